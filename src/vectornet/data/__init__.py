@@ -1,0 +1,1 @@
+"""Scenario model, readers per format, synthetic scenes, cache and batching."""

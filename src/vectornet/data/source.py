@@ -1,0 +1,32 @@
+"""The interface every reader implements, so preprocessing can split any dataset over workers.
+
+A source lists stable string keys (one per scenario, or per file) and loads a group of keys at a time;
+a scenario that cannot be read is yielded as a :class:`~vectornet.errors.ScenarioError` rather than
+raised, so one bad scene never stops a long job.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from typing import Protocol, runtime_checkable
+
+from vectornet.data.scenario import Scenario
+from vectornet.errors import ScenarioError
+
+
+@runtime_checkable
+class ScenarioSource(Protocol):
+    """A dataset on disk, addressed by scenario keys."""
+
+    def keys(self) -> list[str]:
+        """All scenario keys, in a stable sorted order."""
+        ...
+
+    def load(self, keys: Sequence[str]) -> Iterator[Scenario | ScenarioError]:
+        """Load these scenarios, in the given order, one result per key."""
+        ...
+
+
+def load_all(source: ScenarioSource) -> Iterator[Scenario | ScenarioError]:
+    """Every scenario of a source."""
+    return source.load(source.keys())

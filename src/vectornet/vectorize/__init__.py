@@ -1,0 +1,1 @@
+"""Polylines to vectors in target-centric frames (paper §3.1)."""
