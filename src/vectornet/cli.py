@@ -1,0 +1,278 @@
+"""The ``vectornet`` command line: preprocess, train, evaluate, predict, visualize, demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, Final
+
+from vectornet.errors import CheckpointError
+from vectornet.train.config import ConfigError
+
+logger = logging.getLogger("vectornet")
+EXIT_USAGE: Final = 2
+
+_TRAIN_EXAMPLES: Final = """examples:
+  # train on a preprocessed cache with the paper's schedule (Adam 1e-3, x0.3 every 5 epochs, 25 epochs)
+  vectornet train --train caches/av1-train --val caches/av1-val --run-dir runs/av1
+  # change any config key; values are YAML scalars
+  vectornet train --config my.yaml --set train.batch_size=128 --set model.hidden=128 --run-dir runs/wide
+  # continue an interrupted run (same result as an uninterrupted one)
+  vectornet train --run-dir runs/av1 --resume
+  # synthetic scenes generated in memory, no dataset needed
+  vectornet train --set data.synthetic_train=2000 --set data.synthetic_val=200 --run-dir runs/synth
+  # several GPUs / machines: see docs/training.md
+  torchrun --nproc_per_node 4 -m vectornet train --train caches/av1-train --run-dir runs/ddp
+"""
+_EVALUATE_EXAMPLES: Final = """examples:
+  vectornet evaluate --checkpoint runs/av1/best.pt --data caches/av1-val --output eval/av1
+  # the constant-velocity baseline on the same samples, beside the model
+  vectornet evaluate --checkpoint runs/av1/best.pt --data caches/av1-val --baseline constant_velocity
+  # the baseline alone
+  vectornet evaluate --data caches/av1-val --baseline constant_velocity --output eval/cv
+"""
+_PREDICT_EXAMPLES: Final = """examples:
+  # map-frame trajectories as Parquet: scenario_id, track_id, mode, probability, step, x, y, scale
+  vectornet predict --checkpoint runs/av1/best.pt --data caches/av1-val --output predictions.parquet
+"""
+_VISUALIZE_EXAMPLES: Final = """examples:
+  vectornet visualize --checkpoint runs/av1/best.pt --data caches/av1-val --output pictures --count 8
+  vectornet visualize --checkpoint runs/av1/best.pt --data caches/av1-val --scenario 12345
+"""
+_DEMO_EXAMPLES: Final = """examples:
+  vectornet demo                                 # ~3,000 synthetic scenes, a few minutes on CPU
+  vectornet demo --output /tmp/demo --minutes 3  # a shorter training budget
+  vectornet demo --scenes 300 --test-scenes 60 --epochs 2
+"""
+_PREPROCESS_EXAMPLES: Final = """examples:
+  vectornet preprocess --format tables --input ../shared/data/argoverse1/train --output caches/av1-train
+  vectornet preprocess --help   # every option of the preprocess engine
+"""
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the examples' layout and shows defaults."""
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, help="YAML file with data/model/train sections (only keys that change)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one config key (repeatable), e.g. train.lr=0.0005")
+
+
+def _add_data_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, help="preprocessed cache directory (vectornet preprocess output)")
+    p.add_argument("--synthetic", type=int, default=0, metavar="N",
+                   help="instead of --data, generate N synthetic scenes in memory")
+    p.add_argument("--seed", type=int, default=1, help="seed of --synthetic scenes")
+    p.add_argument("--targets", default="all", choices=["focal", "focal_and_scored", "all"],
+                   help="targets of --synthetic scenes")
+
+
+def _add_model_args(p: argparse.ArgumentParser, *, required: bool = True) -> None:
+    p.add_argument("--checkpoint", type=Path, required=required, help="checkpoint (best.pt / last.pt of a run)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--batch-size", type=int, default=256)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every subcommand."""
+    from vectornet.data.preprocess import add_preprocess_arguments
+
+    parser = argparse.ArgumentParser(
+        prog="vectornet", formatter_class=_Formatter,
+        description="VectorNet (Gao et al., CVPR 2020): vectorized HD maps and agent dynamics for motion forecasting.",
+        epilog="Run `vectornet demo` for an end-to-end run on synthetic scenes; `vectornet COMMAND --help` for more.",
+    )
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name: str, help_: str, epilog: str, formatter: type[argparse.HelpFormatter] = _Formatter
+            ) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help_, description=help_, epilog=epilog, formatter_class=formatter)
+
+    # The preprocess engine's options document their own defaults.
+    p = add("preprocess", "vectorize a dataset into a sharded sample cache", _PREPROCESS_EXAMPLES,
+            argparse.RawDescriptionHelpFormatter)
+    add_preprocess_arguments(p)
+
+    p = add("train", "train a VectorNet (CPU, GPU or torchrun DDP)", _TRAIN_EXAMPLES)
+    _add_config_args(p)
+    p.add_argument("--run-dir", type=Path, default=Path("runs/vectornet"), help="checkpoints, logs, config")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt with RUN_DIR/config.yaml")
+    p.add_argument("--train", type=str, help="training cache directory (sets data.train)")
+    p.add_argument("--val", type=str, help="validation cache directory (sets data.val)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="sets train.device")
+
+    p = add("evaluate", "ADE / DE@1s,2s,3s (and @6 metrics) of a checkpoint or a baseline", _EVALUATE_EXAMPLES)
+    _add_model_args(p, required=False)
+    _add_data_args(p)
+    p.add_argument("--baseline", choices=["constant_velocity"], help="also evaluate this baseline")
+    p.add_argument("--output", type=Path, default=Path("evaluation"), help="metrics.json + per_scenario.csv")
+    p.add_argument("--hz", type=float, default=10.0, help="sampling rate of the trajectories")
+
+    p = add("predict", "write map-frame predictions as Parquet", _PREDICT_EXAMPLES)
+    _add_model_args(p)
+    _add_data_args(p)
+    p.add_argument("--output", type=Path, default=Path("predictions.parquet"))
+
+    p = add("visualize", "PNGs of predictions and attention (paper Figure 4)", _VISUALIZE_EXAMPLES)
+    _add_model_args(p)
+    _add_data_args(p)
+    p.add_argument("--output", type=Path, default=Path("pictures"))
+    p.add_argument("--count", type=int, default=8, help="number of samples to draw (spread over the store)")
+    p.add_argument("--scenario", action="append", default=[], help="draw the targets of this scenario id")
+
+    p = add("demo", "synthetic end-to-end run: generate, train, evaluate vs constant velocity, draw", _DEMO_EXAMPLES)
+    from vectornet.demo import DEFAULT_MINUTES, DEFAULT_SCENES, DEFAULT_TEST_SCENES
+
+    p.add_argument("--output", type=Path, default=Path("demo_output"))
+    p.add_argument("--scenes", type=int, default=DEFAULT_SCENES, help="training scenes")
+    p.add_argument("--test-scenes", type=int, default=DEFAULT_TEST_SCENES, help="held-out test scenes")
+    p.add_argument("--epochs", type=int, default=None, help="epochs (default: as many as --minutes allows, <= 25)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--minutes", type=float, default=DEFAULT_MINUTES, help="training time budget")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return parser
+
+
+def _store(args: argparse.Namespace) -> Any:
+    from vectornet.train.data import load_store, synthetic_store
+    from vectornet.vectorize.config import VectorizeConfig
+
+    if args.data is not None:
+        return load_store(args.data)
+    if args.synthetic > 0:
+        return synthetic_store(args.synthetic, args.seed, VectorizeConfig(targets=args.targets))
+    raise ConfigError("give --data CACHE_DIR or --synthetic N")
+
+
+def _cmd_preprocess(args: argparse.Namespace) -> int:
+    from vectornet.data.preprocess import run_preprocess_from_args
+
+    return int(run_preprocess_from_args(args))
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from vectornet.train.config import load_config
+    from vectornet.train.trainer import train
+
+    overrides = list(args.overrides)
+    for flag, key in ((args.train, "data.train"), (args.val, "data.val"), (args.device, "train.device")):
+        if flag is not None:
+            overrides.append(f"{key}={json.dumps(str(flag))}")
+    saved = args.run_dir / "config.yaml"
+    base = args.config if args.config is not None else (saved if args.resume and saved.is_file() else None)
+    config = load_config(base, overrides)
+    result = train(config, args.run_dir, resume=args.resume)
+    best = f", best val DE@3s {result.best_metric:.3f} m" if result.best_metric is not None else ""
+    logger.info("trained %d epochs in %.0f s%s; checkpoints in %s", result.epochs_completed, result.seconds,
+                best, result.run_dir)
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from vectornet.train.checkpoint import load_model
+    from vectornet.train.distributed import DistContext, resolve_device
+    from vectornet.train.evaluate import (
+        CONSTANT_VELOCITY,
+        evaluate_constant_velocity,
+        evaluate_model,
+        format_table,
+        headline_metrics,
+        write_metrics,
+    )
+
+    if args.checkpoint is None and args.baseline is None:
+        raise ConfigError("give --checkpoint and/or --baseline")
+    store = _store(args)
+    results: dict[str, dict[str, float]] = {}
+    if args.checkpoint is not None:
+        device = resolve_device(args.device, DistContext())
+        model, _ = load_model(args.checkpoint, device)
+        acc = evaluate_model(model, store, batch_size=args.batch_size, device=device, hz=args.hz)
+        results["vectornet"] = headline_metrics(acc.compute())
+        write_metrics(args.output, results["vectornet"], acc.rows())
+    if args.baseline is not None:
+        acc = evaluate_constant_velocity(store, hz=args.hz)
+        results[CONSTANT_VELOCITY] = headline_metrics(acc.compute())
+        # With no model to evaluate, the baseline's numbers are the run's metrics.json.
+        write_metrics(args.output, results[CONSTANT_VELOCITY], acc.rows(),
+                      name=CONSTANT_VELOCITY if args.checkpoint is not None else "")
+    print(format_table(results))
+    logger.info("wrote %s", args.output)
+    return 0
+
+
+def _cmd_predict(args: argparse.Namespace) -> int:
+    from vectornet.train.checkpoint import load_model
+    from vectornet.train.distributed import DistContext, resolve_device
+    from vectornet.train.evaluate import write_predictions
+
+    device = resolve_device(args.device, DistContext())
+    model, _ = load_model(args.checkpoint, device)
+    rows = write_predictions(model, _store(args), args.output, batch_size=args.batch_size, device=device)
+    logger.info("wrote %d rows to %s", rows, args.output)
+    return 0
+
+
+def _cmd_visualize(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from vectornet.train.checkpoint import load_model
+    from vectornet.train.distributed import DistContext, resolve_device
+    from vectornet.viz.plot import plot_store_predictions
+
+    device = resolve_device(args.device, DistContext())
+    model, _ = load_model(args.checkpoint, device)
+    store = _store(args)
+    if args.scenario:
+        indices = np.flatnonzero(np.isin(np.asarray(store.scenario_ids), args.scenario))
+        if indices.size == 0:
+            raise ConfigError(f"scenario(s) {args.scenario} not in the data")
+    else:
+        indices = np.unique(np.linspace(0, len(store) - 1, num=min(args.count, len(store))).astype(np.int64))
+    paths = plot_store_predictions(model, store, indices, args.output, device=device)
+    logger.info("wrote %d pictures to %s", len(paths), args.output)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from vectornet.demo import run_demo
+
+    summary = run_demo(args.output, scenes=args.scenes, test_scenes=args.test_scenes, epochs=args.epochs,
+                       seed=args.seed, minutes=args.minutes, device=args.device, progress=not args.no_progress)
+    print(summary["table"])
+    if not summary["beats_constant_velocity"]:
+        logger.warning("VectorNet did not beat constant velocity here: train longer (--minutes) or on more --scenes")
+    return 0
+
+
+_COMMANDS: Final[dict[str, Callable[[argparse.Namespace], int]]] = {
+    "preprocess": _cmd_preprocess,
+    "train": _cmd_train,
+    "evaluate": _cmd_evaluate,
+    "predict": _cmd_predict,
+    "visualize": _cmd_visualize,
+    "demo": _cmd_demo,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 success, 2 bad input or configuration)."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s")
+    try:
+        return _COMMANDS[args.command](args)
+    except (ValueError, CheckpointError, FileNotFoundError) as exc:  # ConfigError, ScenarioError are ValueErrors
+        print(f"vectornet {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

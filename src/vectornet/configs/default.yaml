@@ -1,0 +1,40 @@
+# Default VectorNet run configuration (paper §3-4). Any key can be overridden with
+# `--config FILE` (only the keys that change) and `--set section.key=value`.
+data:
+  train: null            # preprocessed cache directory (vectornet preprocess --output ...)
+  val: null              # validation cache directory; null trains without validation
+  synthetic_train: 0     # with train: null, generate this many synthetic scenes in memory
+  synthetic_val: 0
+  synthetic_seed: 0
+  targets: all           # in-memory vectorization: every moving vehicle is a target
+  hz: 10.0
+model:
+  hidden: 64
+  subgraph_layers: 3
+  global_layers: 1
+  global_width: 64
+  heads: 1
+  scaled_attention: false
+  future_steps: 30
+  modes: 1
+  decoder_hidden: 64
+  node_completion: true
+  mask_ratio: 0.15
+  node_loss_weight: 1.0
+train:
+  epochs: 25
+  batch_size: 64
+  eval_batch_size: 256
+  lr: 0.001
+  lr_decay: 0.3
+  lr_decay_every: 5
+  weight_decay: 0.0
+  grad_clip: null
+  alpha: 1.0
+  seed: 0
+  device: auto
+  prefetch: true
+  tensorboard: true
+  progress: true
+  max_minutes: null
+  num_threads: null

@@ -1,0 +1,282 @@
+"""Argoverse 2 motion forecasting, as published: ``<root>/<id>/scenario_<id>.parquet`` + ``log_map_archive_<id>.json``.
+
+Read with pyarrow and json directly (the ``av2`` devkit is not needed). Lane centerlines are the map's own
+when present, otherwise the average of the two lane boundaries resampled to the same number of points
+along arc length (the devkit's method); lane boundaries become LANE_BOUNDARY polylines with their paint
+type, pedestrian crossings CROSSWALK polygons.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from vectornet.data.scenario import MapPolylines, ObjectType, PolylineKind, Scenario, TrackRole, Tracks
+from vectornet.errors import INVALID, UNREADABLE, ScenarioError
+
+HZ: Final = 10.0
+HISTORY_STEPS: Final = 50
+SOURCE: Final = "argoverse2"
+# The devkit's NUM_CENTERLINE_INTERP_PTS.
+CENTERLINE_POINTS: Final = 10
+SCORED_CATEGORY: Final = 2
+TRACK_COLUMNS: Final = (
+    "track_id",
+    "object_type",
+    "object_category",
+    "timestep",
+    "position_x",
+    "position_y",
+    "heading",
+    "velocity_x",
+    "velocity_y",
+    "focal_track_id",
+    "city",
+)
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+
+def resample_polylines(xy: F64, offsets: I64, num_points: int) -> F64:
+    """Resample every polyline to ``num_points`` points equally spaced along its arc length.
+
+    Polylines are flat points with offsets; the result is [N * num_points, 2]. Repeated points are
+    harmless and a polyline of one point (or zero length) becomes that point repeated.
+    """
+    n = offsets.size - 1
+    if n == 0:
+        return np.zeros((0, 2), dtype=np.float64)
+    counts = np.diff(offsets)
+    if (counts < 1).any():
+        raise ValueError("resample_polylines: empty polyline")
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    # A segment is within a polyline unless it joins the last point of one to the first of the next.
+    inner = np.ones(seg.size, dtype=np.bool_)
+    inner[offsets[1:-1] - 1] = False
+    seg = np.where(inner, seg, 0.0)
+    cum = np.zeros(xy.shape[0], dtype=np.float64)
+    np.cumsum(seg, out=cum[1:])
+    start_cum = cum[offsets[:-1]]
+    length = cum[offsets[1:] - 1] - start_cum
+    frac = np.linspace(0.0, 1.0, num_points)
+    poly = np.repeat(np.arange(n), num_points)
+    target = start_cum[poly] + np.tile(frac, n) * length[poly]
+    # Index of the segment's start point: the last point of the polyline at or before the target.
+    j = np.searchsorted(cum, target, side="right") - 1
+    j = np.clip(j, offsets[:-1][poly], np.maximum(offsets[1:][poly] - 2, offsets[:-1][poly]))
+    j_next = np.minimum(j + 1, offsets[1:][poly] - 1)
+    span = cum[j_next] - cum[j]
+    t = np.divide(target - cum[j], span, out=np.zeros_like(target), where=span > 0)
+    t = np.clip(t, 0.0, 1.0)
+    return xy[j] + (xy[j_next] - xy[j]) * t[:, None]
+
+
+def _points(items: Any, what: str) -> F64:
+    try:
+        pts = np.array([(p["x"], p["y"]) for p in items], dtype=np.float64).reshape(-1, 2)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ScenarioError(INVALID, f"bad point list in {what}: {exc!r}") from None
+    if pts.shape[0] == 0:
+        raise ScenarioError(INVALID, f"empty point list in {what}")
+    return pts
+
+
+def _offsets(parts: Sequence[F64]) -> I64:
+    out = np.zeros(len(parts) + 1, dtype=np.int64)
+    np.cumsum([p.shape[0] for p in parts], out=out[1:])
+    return out
+
+
+def read_map(path: Path, *, centerline_points: int = CENTERLINE_POINTS, lane_boundaries: bool = True) -> MapPolylines:
+    """Parse an AV2 ``log_map_archive_*.json`` into lane centerlines, lane boundaries and crosswalks.
+
+    Polyline ids: lanes keep their map id, crosswalks theirs; boundaries get fresh ids above all map ids.
+
+    Raises:
+        ScenarioError: ``unreadable`` when the JSON cannot be parsed, ``invalid`` when fields are missing.
+    """
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise ScenarioError(UNREADABLE, f"cannot read map JSON: {exc}", path=str(path)) from exc
+    try:
+        lanes = list(doc["lane_segments"].values())
+        crossings = list(doc.get("pedestrian_crossings", {}).values())
+        lane_ids = [int(v["id"]) for v in lanes]
+        crossing_ids = [int(v["id"]) for v in crossings]
+        lefts = [_points(v["left_lane_boundary"], f"lane {v['id']} left boundary") for v in lanes]
+        rights = [_points(v["right_lane_boundary"], f"lane {v['id']} right boundary") for v in lanes]
+        given = [v.get("centerline") for v in lanes]
+        intersection = np.array([bool(v.get("is_intersection", False)) for v in lanes], dtype=np.bool_)
+        marks = [(str(v.get("left_lane_mark_type", "")), str(v.get("right_lane_mark_type", ""))) for v in lanes]
+        polygons = [
+            np.concatenate(
+                [_points(v["edge1"], f"crosswalk {v['id']} edge1"), _points(v["edge2"], f"crosswalk {v['id']}")[::-1]]
+            )
+            for v in crossings
+        ]
+    except (KeyError, TypeError, AttributeError, ValueError) as exc:
+        err = exc if isinstance(exc, ScenarioError) else ScenarioError(INVALID, f"bad map JSON field: {exc!r}")
+        raise err.located(path=str(path)) from None
+
+    centers = _centerlines(lefts, rights, given, centerline_points)
+    n_lane, n_cross = len(lanes), len(crossings)
+    first_free = max([*lane_ids, *crossing_ids, -1]) + 1
+    boundaries = [p for pair in zip(lefts, rights, strict=True) for p in pair] if lane_boundaries else []
+    n_bound = len(boundaries)
+    parts = [*centers, *boundaries, *polygons]
+    kinds = (
+        [PolylineKind.LANE_CENTERLINE] * n_lane
+        + [PolylineKind.LANE_BOUNDARY] * n_bound
+        + [PolylineKind.CROSSWALK] * n_cross
+    )
+    n = len(parts)
+    mark_type = ("",) * n_lane + (tuple(m for pair in marks for m in pair) if lane_boundaries else ()) + ("",) * n_cross
+    return MapPolylines(
+        ids=np.array([*lane_ids, *range(first_free, first_free + n_bound), *crossing_ids], dtype=np.int64),
+        kind=np.array(kinds, dtype=np.int8).reshape(n),
+        offsets=_offsets(parts),
+        xy=np.concatenate(parts) if parts else np.zeros((0, 2), np.float64),
+        turn_direction=np.zeros(n, dtype=np.int8),
+        has_traffic_control=np.zeros(n, dtype=np.bool_),
+        is_intersection=np.concatenate([intersection, np.zeros(n - n_lane, dtype=np.bool_)]),
+        speed_limit=np.full(n, np.nan, dtype=np.float32),
+        mark_type=mark_type,
+    )
+
+
+def _centerlines(lefts: list[F64], rights: list[F64], given: list[Any], num_points: int) -> list[F64]:
+    """The map's own centerlines where present; the rest computed from the boundaries in one batch."""
+    out: list[F64 | None] = [_points(g, "lane centerline") if g else None for g in given]
+    missing = [i for i, c in enumerate(out) if c is None]
+    if missing:
+        left = resample_polylines(
+            np.concatenate([lefts[i] for i in missing]), _offsets([lefts[i] for i in missing]), num_points
+        )
+        right = resample_polylines(
+            np.concatenate([rights[i] for i in missing]), _offsets([rights[i] for i in missing]), num_points
+        )
+        mid = ((left + right) / 2.0).reshape(len(missing), num_points, 2)
+        for row, i in enumerate(missing):
+            out[i] = mid[row]
+    return [c for c in out if c is not None]
+
+
+class Argoverse2Source:
+    """Argoverse 2 scenarios: one folder per scenario id under ``root``.
+
+    The focal track (``focal_track_id``) is FOCAL, scored tracks (``object_category == 2``) SCORED,
+    everything else context. History is 50 steps; the future is whatever the file holds beyond it
+    (60 for train/val, 0 for test).
+
+    Args:
+        root: the split folder.
+        centerline_points: points per lane centerline computed from boundaries.
+        lane_boundaries: also emit lane boundaries as LANE_BOUNDARY polylines.
+    """
+
+    def __init__(
+        self, root: str | Path, *, centerline_points: int = CENTERLINE_POINTS, lane_boundaries: bool = True
+    ) -> None:
+        self.root = Path(root)
+        if centerline_points < 2:
+            raise ValueError(f"centerline_points must be >= 2, got {centerline_points}")
+        self.centerline_points = int(centerline_points)
+        self.lane_boundaries = bool(lane_boundaries)
+
+    def keys(self) -> list[str]:
+        """Scenario ids (sub-folder names), sorted."""
+        return sorted(p.name for p in self.root.iterdir() if p.is_dir()) if self.root.is_dir() else []
+
+    def load(self, keys: Sequence[str]) -> Iterator[Scenario | ScenarioError]:
+        """Load scenarios in the given order; failures are yielded as ScenarioError."""
+        for key in keys:
+            folder = self.root / str(key)
+            track_path = folder / f"scenario_{key}.parquet"
+            map_path = folder / f"log_map_archive_{key}.json"
+            try:
+                tracks, city, steps = _read_tracks(track_path)
+                lanes = read_map(
+                    map_path, centerline_points=self.centerline_points, lane_boundaries=self.lane_boundaries
+                )
+                scenario = Scenario(
+                    scenario_id=str(key),
+                    tracks=tracks,
+                    map=lanes,
+                    hz=HZ,
+                    history_steps=HISTORY_STEPS,
+                    future_steps=max(steps - HISTORY_STEPS, 0),
+                    city=city,
+                    source=SOURCE,
+                )
+                scenario.validate()
+            except ScenarioError as err:
+                yield err.located(scenario_id=str(key), path=str(track_path))
+                continue
+            yield scenario
+
+
+def _read_tracks(path: Path) -> tuple[Tracks, str, int]:
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise ScenarioError(UNREADABLE, f"cannot read scenario Parquet: {exc}", path=str(path)) from exc
+    missing = [c for c in TRACK_COLUMNS if c not in table.column_names]
+    if missing:
+        raise ScenarioError(INVALID, f"missing column(s) {missing}", path=str(path))
+    if table.num_rows == 0:
+        raise ScenarioError(INVALID, "no track rows", path=str(path))
+    for c in ("track_id", "timestep", "position_x", "position_y"):
+        if table.column(c).null_count:
+            raise ScenarioError(INVALID, f"null values in column {c}", path=str(path))
+    track_enc = pc.dictionary_encode(table.column("track_id").combine_chunks())
+    track_code = track_enc.indices.to_numpy().astype(np.int64)
+    ts = np.asarray(table.column("timestep").to_numpy(), dtype=np.int64)
+    order = np.lexsort((ts, track_code))
+    tc, st = track_code[order], ts[order]
+    starts = np.flatnonzero(np.r_[True, tc[1:] != tc[:-1]])
+    if ((tc[1:] == tc[:-1]) & (st[1:] == st[:-1])).any():
+        raise ScenarioError(INVALID, "a track has two rows at the same timestep", path=str(path))
+    names = [str(v) for v in track_enc.dictionary.to_pylist()]
+    ids = tuple(names[c] for c in tc[starts])
+    focal_ids = pc.unique(table.column("focal_track_id")).to_pylist()
+    if len(focal_ids) != 1 or focal_ids[0] not in names:
+        raise ScenarioError(INVALID, f"focal_track_id {focal_ids} does not name one track", path=str(path))
+    type_enc = pc.dictionary_encode(table.column("object_type").combine_chunks())
+    # The last entry is what a null type (code -1) becomes.
+    type_lookup = np.array(
+        [*(int(ObjectType.parse(str(v))) for v in type_enc.dictionary.to_pylist()), ObjectType.UNKNOWN], np.int8
+    )
+    type_codes = type_enc.indices.fill_null(-1).to_numpy().astype(np.int64)
+    object_type = type_lookup[type_codes[order][starts]]
+    category = np.asarray(table.column("object_category").fill_null(0).to_numpy(), dtype=np.int64)[order][starts]
+    role = np.where(category == SCORED_CATEGORY, TrackRole.SCORED, TrackRole.OTHER).astype(np.int8)
+    role[np.array(ids, dtype=object) == focal_ids[0]] = TrackRole.FOCAL
+
+    def col(name: str) -> F64:
+        return np.asarray(table.column(name).cast(pa.float64()).fill_null(np.nan).to_numpy(), dtype=np.float64)[order]
+
+    n = order.size
+    tracks = Tracks(
+        ids=ids,
+        object_type=object_type,
+        role=role,
+        offsets=np.append(starts, n).astype(np.int64),
+        timestep=st.astype(np.int32),
+        xy=np.stack([col("position_x"), col("position_y")], axis=1),
+        heading=col("heading").astype(np.float32),
+        velocity=np.stack([col("velocity_x"), col("velocity_y")], axis=1).astype(np.float32),
+        size=np.full((starts.size, 2), np.nan, dtype=np.float32),
+    )
+    cities = pc.unique(table.column("city")).to_pylist()
+    return tracks, str(cities[0]) if len(cities) == 1 and cities[0] else "", int(st.max()) + 1

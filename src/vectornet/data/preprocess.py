@@ -1,0 +1,448 @@
+"""Preprocessing: a dataset on disk to a resumable, shardable cache of vectorized samples.
+
+The source's keys are split into fixed-size chunks; each chunk is vectorized (in worker processes when
+``workers > 1``, each re-opening the source from its spawn-safe ``(fmt, path, options)``) and written
+as ``part-<chunk>.npz`` plus a small ``part-<chunk>.json`` report, both atomically. A chunk whose report
+carries the run's config hash is done, so an interrupted run resumes where it stopped, and
+``shard=(i, n)`` processes only the chunks with ``chunk % n == i``. ``manifest.json`` sums the reports of
+all parts present. A bad scenario is skipped and reported (or, with ``strict``, stops the run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import multiprocessing
+import os
+import sys
+import tempfile
+from collections import Counter
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Final
+
+from tqdm import tqdm
+
+from vectornet.data import readers
+from vectornet.data.cache import SampleStore
+from vectornet.data.sample import Sample
+from vectornet.data.scenario import Scenario
+from vectornet.data.source import ScenarioSource
+from vectornet.errors import INVALID, UNREADABLE, ScenarioError
+from vectornet.vectorize.config import VectorizeConfig
+from vectornet.vectorize.vectorize import vectorize_scenario
+
+MANIFEST: Final = "manifest.json"
+DEFAULT_CHUNK_SIZE: Final = 256
+MAX_EXAMPLES: Final = 5
+FORMATS: Final = ("tables", "argoverse1", "argoverse2")
+
+
+class CacheConfigError(ValueError):
+    """The output folder holds a cache made with a different configuration."""
+
+
+@dataclass(frozen=True)
+class _Task:
+    """One chunk of work; plain data, so it crosses to spawned workers."""
+
+    fmt: str
+    path: str
+    options: dict[str, Any]
+    config: dict[str, Any]
+    chunk: int
+    keys: tuple[str, ...]
+    output_dir: str
+    config_hash: str
+    strict: bool
+
+
+@dataclass
+class _Report:
+    """What a chunk produced; saved as ``part-<chunk>.json``."""
+
+    chunk: int
+    config_hash: str
+    keys_digest: str
+    scenarios: int = 0
+    samples: int = 0
+    skipped: dict[str, int] = field(default_factory=dict)
+    examples: list[dict[str, str]] = field(default_factory=list)
+    error: dict[str, str] | None = None  # the first bad scenario of a strict run
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def _keys_digest(keys: Sequence[str]) -> str:
+    return hashlib.sha256("\n".join(keys).encode()).hexdigest()[:16]
+
+
+def part_name(chunk: int) -> str:
+    """File stem of a chunk's outputs."""
+    return f"part-{chunk:06d}"
+
+
+def config_hash(fmt: str, config: VectorizeConfig, chunk_size: int, source_options: dict[str, Any]) -> str:
+    """Hash of everything that decides a cache's content and its chunking."""
+    blob = json.dumps(
+        {"format": fmt, "vectorize": config.to_dict(), "chunk_size": chunk_size, "source_options": source_options},
+        sort_keys=True,
+        default=str,
+    ).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _write_json_atomic(path: Path, payload: dict[str, Any]) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(payload, f, indent=2, sort_keys=True)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        with path.open(encoding="utf-8") as f:
+            data = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _load_each(source: ScenarioSource, keys: Sequence[str]) -> Iterator[tuple[str, Scenario | ScenarioError]]:
+    """Pairs (key, scenario or error); a reader that raises is retried key by key, so one file cannot sink a chunk."""
+    done = 0
+    try:
+        for result in source.load(keys):
+            yield keys[done], result
+            done += 1
+        return
+    except Exception:  # any reader failure becomes a per-key report below
+        pass
+    for key in keys[done:]:
+        try:
+            yield key, next(iter(source.load([key])))
+        except Exception as exc:  # reported as unreadable, never a crash of the run
+            yield key, ScenarioError(UNREADABLE, f"{type(exc).__name__}: {exc}", scenario_id=key)
+
+
+def _process(task: _Task) -> dict[str, Any]:
+    """Vectorize one chunk and write its part files; runs in a worker process."""
+    report = _Report(chunk=task.chunk, config_hash=task.config_hash, keys_digest=_keys_digest(task.keys))
+    config = VectorizeConfig.from_dict(task.config)
+    samples: list[Sample] = []
+    skipped: Counter[str] = Counter()
+    try:
+        source = readers.open_source(task.fmt, task.path, **task.options)
+        results: Iterator[tuple[str, Scenario | ScenarioError]] = _load_each(source, list(task.keys))
+    except Exception as exc:  # an unopenable source skips the chunk's keys, reported
+        err = ScenarioError(UNREADABLE, f"cannot open source: {type(exc).__name__}: {exc}")
+        results = iter([(k, err.located(scenario_id=k)) for k in task.keys])
+    for key, result in results:
+        report.scenarios += 1
+        if isinstance(result, Scenario):
+            try:
+                samples.extend(vectorize_scenario(result, config))
+                continue
+            except ScenarioError as exc:
+                result = exc
+            except Exception as exc:  # one bad scene is reported, never a crash of the run
+                result = ScenarioError(INVALID, f"vectorization failed: {type(exc).__name__}: {exc}")
+        err = result.located(scenario_id=key, path=task.path)
+        skipped[err.reason] += 1
+        if len(report.examples) < MAX_EXAMPLES:
+            report.examples.append({"key": key, "reason": err.reason, "message": str(err)})
+        if task.strict:
+            report.error = {"key": key, "reason": err.reason, "message": err.detail, "path": err.path or task.path}
+            break
+    report.skipped = dict(skipped)
+    report.samples = len(samples)
+    if report.error is None:
+        out = Path(task.output_dir)
+        SampleStore.from_samples(samples).save(out / f"{part_name(task.chunk)}.npz")
+        # The JSON report is written last: its presence marks the chunk as done.
+        _write_json_atomic(out / f"{part_name(task.chunk)}.json", report.to_dict())
+    return report.to_dict()
+
+
+def _existing_hashes(output_dir: Path) -> set[str]:
+    hashes = set()
+    manifest = _read_json(output_dir / MANIFEST)
+    if manifest is not None and "config_hash" in manifest:
+        hashes.add(str(manifest["config_hash"]))
+    for p in output_dir.glob("part-*.json"):
+        report = _read_json(p)
+        if report is not None and "config_hash" in report:
+            hashes.add(str(report["config_hash"]))
+    return hashes
+
+
+def _clear(output_dir: Path) -> None:
+    for pattern in ("part-*.npz", "part-*.json", MANIFEST):
+        for p in output_dir.glob(pattern):
+            p.unlink()
+
+
+def _done_reports(output_dir: Path, digest: str, chunks: Sequence[Sequence[str]]) -> dict[int, dict[str, Any]]:
+    """Reports of the chunks already done with this config and these keys (a changed dataset redoes its chunks)."""
+    done = {}
+    for chunk, keys in enumerate(chunks):
+        report = _read_json(output_dir / f"{part_name(chunk)}.json")
+        if (
+            report is not None
+            and report.get("config_hash") == digest
+            and report.get("keys_digest") == _keys_digest(keys)
+            and (output_dir / f"{part_name(chunk)}.npz").is_file()
+        ):
+            done[chunk] = report
+    return done
+
+
+def _manifest(
+    fmt: str,
+    input_path: str,
+    config: VectorizeConfig,
+    digest: str,
+    chunk_size: int,
+    total: int,
+    reports: dict[int, dict[str, Any]],
+    num_keys: int,
+) -> dict[str, Any]:
+    skipped: Counter[str] = Counter()
+    examples: list[dict[str, str]] = []
+    for chunk in sorted(reports):
+        skipped.update(reports[chunk].get("skipped", {}))
+        examples.extend(reports[chunk].get("examples", []))
+    scenarios = sum(int(r.get("scenarios", 0)) for r in reports.values())
+    samples = sum(int(r.get("samples", 0)) for r in reports.values())
+    return {
+        "format": fmt,
+        "input": input_path,
+        "config": config.to_dict(),
+        "config_hash": digest,
+        "vectorize_digest": config.digest(),
+        "chunk_size": chunk_size,
+        "keys": num_keys,
+        "chunks_done": len(reports),
+        "chunks_total": total,
+        "complete": len(reports) == total,
+        "scenarios": scenarios,
+        "samples": samples,
+        "samples_per_scenario": samples / scenarios if scenarios else 0.0,
+        "skipped": dict(sorted(skipped.items())),
+        "skipped_examples": examples[:MAX_EXAMPLES],
+    }
+
+
+def preprocess(
+    fmt: str,
+    input_path: str | Path,
+    output_dir: str | Path,
+    *,
+    config: VectorizeConfig,
+    workers: int = 1,
+    shard: tuple[int, int] = (0, 1),
+    strict: bool = False,
+    progress: bool = True,
+    source_options: dict[str, Any] | None = None,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Vectorize a dataset into ``output_dir`` (resumable, shardable); returns the manifest.
+
+    Args:
+        fmt: source format, one of ``tables``, ``argoverse1``, ``argoverse2``.
+        input_path: the dataset folder.
+        output_dir: the cache folder (created if missing).
+        config: the vectorization settings.
+        workers: worker processes (1: in this process).
+        shard: ``(i, n)``: only chunks with ``chunk % n == i``.
+        strict: stop at the first bad scenario with a ScenarioError naming it.
+        progress: show a tqdm bar.
+        source_options: keyword options of the reader.
+        chunk_size: scenarios per part file.
+        overwrite: replace a cache made with another configuration instead of refusing.
+
+    Returns:
+        The manifest (also written to ``output_dir/manifest.json``).
+
+    Raises:
+        CacheConfigError: ``output_dir`` holds parts of another configuration and ``overwrite`` is off.
+        ScenarioError: with ``strict``, the first bad scenario.
+        ValueError: bad arguments.
+    """
+    index, count = shard
+    if not (count >= 1 and 0 <= index < count):
+        raise ValueError(f"bad shard {index}/{count}: need 0 <= I < N")
+    if workers < 1 or chunk_size < 1:
+        raise ValueError(f"workers and chunk_size must be >= 1, got {workers} and {chunk_size}")
+    options = dict(source_options or {})
+    in_path = str(input_path)
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    digest = config_hash(fmt, config, chunk_size, options)
+    others = _existing_hashes(out) - {digest}
+    if others:
+        if not overwrite:
+            raise CacheConfigError(
+                f"{out} holds a cache with config hash {sorted(others)[0]}, this run has {digest}; "
+                "use another output folder or overwrite"
+            )
+        _clear(out)
+
+    keys = readers.open_source(fmt, in_path, **options).keys()
+    chunks = [tuple(keys[start : start + chunk_size]) for start in range(0, len(keys), chunk_size)]
+    total = len(chunks)
+    done = _done_reports(out, digest, chunks)
+    tasks = [
+        _Task(fmt, in_path, options, config.to_dict(), c, chunk_keys, str(out), digest, strict)
+        for c, chunk_keys in enumerate(chunks)
+        if c % count == index and c not in done
+    ]
+    bar = tqdm(total=sum(len(t.keys) for t in tasks), unit="scene", disable=not progress, desc="preprocess")
+    try:
+        for report in _run(tasks, workers):
+            bar.update(int(report["scenarios"]))
+            if report.get("error") is not None:
+                e = report["error"]
+                raise ScenarioError(e["reason"], e["message"], scenario_id=e["key"], path=e["path"])
+    finally:
+        bar.close()
+    manifest = _manifest(fmt, in_path, config, digest, chunk_size, total, _done_reports(out, digest, chunks), len(keys))
+    manifest["shard"] = [index, count]
+    _write_json_atomic(out / MANIFEST, manifest)
+    return manifest
+
+
+def _run(tasks: list[_Task], workers: int) -> Iterator[dict[str, Any]]:
+    if workers == 1 or len(tasks) <= 1:
+        yield from map(_process, tasks)
+        return
+    # spawn: safe with torch and threads in the parent, and the same on every platform.
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(min(workers, len(tasks))) as pool:
+        yield from pool.imap_unordered(_process, tasks)
+        # A clean exit instead of the context manager's terminate, so workers release their resources.
+        pool.close()
+        pool.join()
+
+
+# Command line: the CLI owner mounts these on the `vectornet preprocess` subcommand.
+
+_CONFIG_OPTIONS: Final[tuple[tuple[str, str, type, str], ...]] = (
+    ("--targets", "targets", str, "focal, focal_and_scored or all"),
+    ("--target-types", "target_object_types", str, "comma-separated object types eligible in --targets all"),
+    ("--target-min-motion", "target_min_motion_m", float, "--targets all: least motion over the window, m"),
+    ("--map-radius", "map_radius_m", float, "keep map polylines with a point within this distance, m"),
+    ("--agent-radius", "agent_radius_m", float, "keep agents observed within this distance, m"),
+    ("--resample", "map_resample_m", float, "map key point spacing, m"),
+    ("--max-vectors", "max_vectors_per_polyline", int, "split polylines longer than this many vectors"),
+    ("--history-steps", "history_steps", int, "override the history length"),
+    ("--future-steps", "future_steps", int, "override the future length"),
+    ("--current-step", "current_step", int, "override the current step index"),
+    ("--min-history-steps", "min_history_steps", int, "least observed history steps of a target"),
+    ("--heading-min-displacement", "heading_min_displacement_m", float, "shortest displacement for a heading, m"),
+)
+_CONFIG_FLAGS: Final[tuple[tuple[str, str, bool, str], ...]] = (
+    ("--no-map", "include_map", False, "drop map polylines"),
+    ("--no-agents", "include_agents", False, "drop other agents"),
+    ("--partial-future", "require_full_future", False, "allow targets with unobserved future steps (masked)"),
+    ("--no-source-heading", "use_source_heading", False, "always take the heading from the history"),
+)
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard takes I/N, got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise argparse.ArgumentTypeError(f"--shard {text}: need 0 <= I < N")
+    return i, n
+
+
+def add_preprocess_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``vectornet preprocess`` options to ``parser``."""
+    parser.add_argument("--format", required=True, choices=FORMATS, help="dataset layout")
+    parser.add_argument("--input", required=True, type=Path, help="dataset folder")
+    parser.add_argument("--output", required=True, type=Path, help="cache folder")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes")
+    parser.add_argument("--shard", type=_shard, default=(0, 1), help="I/N: process only chunks with chunk %% N == I")
+    parser.add_argument("--strict", action="store_true", help="stop at the first bad scenario")
+    parser.add_argument("--overwrite", action="store_true", help="replace a cache made with another configuration")
+    parser.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK_SIZE, help="scenarios per part file")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--source-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="reader option (value parsed as JSON when it can be), repeatable",
+    )
+    group = parser.add_argument_group("vectorization")
+    for flag, name, kind, text in _CONFIG_OPTIONS:
+        group.add_argument(flag, dest=f"vz_{name}", type=kind, default=None, help=text)
+    for flag, name, value, text in _CONFIG_FLAGS:
+        group.add_argument(flag, dest=f"vz_{name}", action="store_const", const=value, default=None, help=text)
+
+
+def config_from_args(args: argparse.Namespace) -> VectorizeConfig:
+    """The VectorizeConfig of parsed ``add_preprocess_arguments`` options (defaults where not given)."""
+    values: dict[str, Any] = {}
+    for name in [n for _, n, _, _ in _CONFIG_OPTIONS] + [n for _, n, _, _ in _CONFIG_FLAGS]:
+        value = getattr(args, f"vz_{name}", None)
+        if value is not None:
+            values[name] = value
+    if "target_object_types" in values:
+        values["target_object_types"] = [t.strip() for t in values["target_object_types"].split(",") if t.strip()]
+    return VectorizeConfig.from_dict(values)
+
+
+def _source_options(items: Sequence[str]) -> dict[str, Any]:
+    options: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--source-option takes KEY=VALUE, got {item!r}")
+        try:
+            options[key] = json.loads(raw)
+        except ValueError:
+            options[key] = raw
+    return options
+
+
+def run_preprocess_from_args(args: argparse.Namespace) -> int:
+    """Run ``vectornet preprocess``; returns the exit status (0 ok, 1 bad scenario in strict mode, 2 usage)."""
+    try:
+        manifest = preprocess(
+            args.format,
+            args.input,
+            args.output,
+            config=config_from_args(args),
+            workers=args.workers,
+            shard=args.shard,
+            strict=args.strict,
+            progress=not args.no_progress,
+            source_options=_source_options(args.source_option),
+            chunk_size=args.chunk_size,
+            overwrite=args.overwrite,
+        )
+    except ScenarioError as exc:
+        print(f"vectornet preprocess: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        print(f"vectornet preprocess: {exc}", file=sys.stderr)
+        return 2
+    skipped = ", ".join(f"{k}={v}" for k, v in manifest["skipped"].items()) or "none"
+    print(
+        f"{manifest['samples']} samples from {manifest['scenarios']} scenarios "
+        f"(chunks {manifest['chunks_done']}/{manifest['chunks_total']}, skipped: {skipped}) in {args.output}"
+    )
+    return 0

@@ -1,0 +1,612 @@
+"""Scenario tables: our "bring your own data" format (``tracks.parquet`` + ``map.parquet``).
+
+One row per track observation and one row per map point; the layout is documented in docs/formats.md.
+Reading is columnar: a group of keys is filtered with Arrow, sorted once, and split into scenes at
+numpy boundaries, so the cost per row never goes through Python.
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+import os
+import uuid
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from vectornet.data.scenario import (
+    MapPolylines,
+    ObjectType,
+    PolylineKind,
+    Scenario,
+    TrackRole,
+    Tracks,
+    TurnDirection,
+)
+from vectornet.errors import INVALID, UNREADABLE, ScenarioError
+
+TRACKS_FILE: Final = "tracks.parquet"
+MAP_FILE: Final = "map.parquet"
+TRACK_COLUMNS: Final = ("scenario_id", "track_id", "object_type", "role", "timestep", "x", "y")
+TRACK_OPTIONAL: Final = ("city", "heading", "vx", "vy", "length", "width")
+MAP_COLUMNS: Final = ("scenario_id", "polyline_id", "point_index", "kind", "x", "y")
+MAP_OPTIONAL: Final = ("turn_direction", "has_traffic_control", "is_intersection", "speed_limit", "mark_type")
+METADATA_KEYS: Final = ("hz", "history_steps", "future_steps")
+# Keys per Arrow filter-and-sort pass: large enough to amortise the pass, small enough to bound memory.
+LOAD_GROUP: Final = 512
+# Scenarios per written row group; row-group statistics then let readers skip most of the file.
+WRITE_GROUP: Final = 256
+
+_TRACKS_SCHEMA: Final = pa.schema(
+    [
+        ("scenario_id", pa.string()),
+        ("city", pa.string()),
+        ("track_id", pa.string()),
+        ("object_type", pa.string()),
+        ("role", pa.string()),
+        ("timestep", pa.int32()),
+        ("x", pa.float64()),
+        ("y", pa.float64()),
+        ("heading", pa.float32()),
+        ("vx", pa.float32()),
+        ("vy", pa.float32()),
+        ("length", pa.float32()),
+        ("width", pa.float32()),
+    ]
+)
+_MAP_SCHEMA: Final = pa.schema(
+    [
+        ("scenario_id", pa.string()),
+        ("polyline_id", pa.int64()),
+        ("point_index", pa.int32()),
+        ("kind", pa.string()),
+        ("x", pa.float64()),
+        ("y", pa.float64()),
+        ("turn_direction", pa.string()),
+        ("has_traffic_control", pa.bool_()),
+        ("is_intersection", pa.bool_()),
+        ("speed_limit", pa.float32()),
+        ("mark_type", pa.string()),
+    ]
+)
+
+
+@dataclass(frozen=True)
+class _Split:
+    """Rows of one Arrow pass sorted by (requested key, group, order) and cut at group boundaries."""
+
+    key_bounds: npt.NDArray[np.int64]  # rows of key i: key_bounds[i]:key_bounds[i + 1]
+    group_starts: npt.NDArray[np.int64]  # first row of every group (track or polyline), global
+    group_key: npt.NDArray[np.int64]  # requested-key index of every group
+    order: npt.NDArray[np.int64]  # row permutation that sorts the pass
+    duplicate_key: npt.NDArray[np.bool_]  # per key: two rows share (group, order) value
+
+
+class _Parquet:
+    """One Parquet file opened lazily, with per-row-group scenario_id ranges for pruning."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._file: pq.ParquetFile | None = None
+        self._ranges: list[tuple[str, str] | None] = []
+
+    @property
+    def file(self) -> pq.ParquetFile:
+        if self._file is None:
+            try:
+                names = pq.ParquetFile(self.path).schema_arrow
+                # Strings come back dictionary-encoded: ids and names are then hashed once, by the reader.
+                strings = [f.name for f in names if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
+                self._file = pq.ParquetFile(self.path, read_dictionary=strings)
+            except (OSError, pa.ArrowException) as exc:
+                raise ScenarioError(UNREADABLE, f"cannot open Parquet file: {exc}", path=str(self.path)) from exc
+            self._ranges = self._row_group_ranges(self._file)
+        return self._file
+
+    @staticmethod
+    def _row_group_ranges(f: pq.ParquetFile) -> list[tuple[str, str] | None]:
+        names = f.schema_arrow.names
+        if "scenario_id" not in names:
+            return [None] * f.num_row_groups
+        col = names.index("scenario_id")
+        out: list[tuple[str, str] | None] = []
+        for g in range(f.num_row_groups):
+            stats = f.metadata.row_group(g).column(col).statistics
+            ok = stats is not None and stats.has_min_max
+            out.append((str(stats.min), str(stats.max)) if ok else None)
+        return out
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.file.schema_arrow.names)
+
+    def metadata(self) -> dict[str, str]:
+        raw = self.file.schema_arrow.metadata or {}
+        return {k.decode(): v.decode() for k, v in raw.items()}
+
+    def read(self, columns: Sequence[str], keys: Sequence[str]) -> pa.Table:
+        """Rows of these scenario keys (and possibly others) from the row groups that may hold them."""
+        f = self.file
+        ordered = sorted(keys)
+        groups = [g for g, r in enumerate(self._ranges) if r is None or _any_between(ordered, r[0], r[1])]
+        try:
+            table = f.read_row_groups(groups, columns=list(columns)) if groups else f.schema_arrow.empty_table()
+        except (OSError, pa.ArrowException) as exc:
+            raise ScenarioError(UNREADABLE, f"cannot read Parquet data: {exc}", path=str(self.path)) from exc
+        return table.select(list(columns)).unify_dictionaries().combine_chunks()
+
+
+def _any_between(sorted_keys: Sequence[str], lo: str, hi: str) -> bool:
+    i = bisect.bisect_left(sorted_keys, lo)
+    return i < len(sorted_keys) and sorted_keys[i] <= hi
+
+
+def _present(names: Sequence[str], required: Sequence[str], optional: Sequence[str], path: Path) -> list[str]:
+    missing = [c for c in required if c not in names]
+    if missing:
+        raise ScenarioError(INVALID, f"missing required column(s) {missing}", path=str(path))
+    return [*required, *(c for c in optional if c in names)]
+
+
+def _parse_metadata(meta: dict[str, str], path: Path) -> tuple[float, int, int, str]:
+    missing = [k for k in METADATA_KEYS if k not in meta]
+    if missing:
+        raise ScenarioError(INVALID, f"Parquet key-value metadata lacks {missing}", path=str(path))
+    try:
+        hz, history, future = float(meta["hz"]), int(meta["history_steps"]), int(meta["future_steps"])
+    except ValueError as exc:
+        raise ScenarioError(INVALID, f"bad Parquet metadata value: {exc}", path=str(path)) from None
+    if not (hz > 0 and history >= 1 and future >= 0):
+        raise ScenarioError(INVALID, f"bad time split hz={hz} history={history} future={future}", path=str(path))
+    return hz, history, future, meta.get("source", "")
+
+
+def _codes(column: pa.ChunkedArray | pa.Array) -> tuple[npt.NDArray[np.int64], list[str | None]]:
+    """Dictionary codes (first-appearance order) and the dictionary values of a string column."""
+    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    enc = arr if pa.types.is_dictionary(arr.type) else pc.dictionary_encode(arr)
+    codes = enc.indices.fill_null(-1).to_numpy(zero_copy_only=False).astype(np.int64)
+    return codes, enc.dictionary.to_pylist()
+
+
+def _float(table: pa.Table, name: str, dtype: type[np.floating], rows: int) -> npt.NDArray[np.floating]:
+    """A float column as numpy with nulls as NaN; all NaN where the column is absent."""
+    if name not in table.column_names:
+        return np.full(rows, np.nan, dtype=dtype)
+    col = table.column(name).cast(pa.float64())
+    return np.asarray(col.fill_null(np.nan).to_numpy(), dtype=dtype)
+
+
+def _is_sorted(*keys: npt.NDArray[np.int64]) -> bool:
+    """Whether rows are already in lexicographic order of ``keys`` (most significant first)."""
+    if keys[0].size < 2:
+        return True
+    settled = np.zeros(keys[0].size - 1, dtype=np.bool_)
+    for key in keys:
+        step = np.diff(key)
+        if ((step < 0) & ~settled).any():
+            return False
+        settled |= step > 0
+    return True
+
+
+def _split(
+    key_index: npt.NDArray[np.int64], group: npt.NDArray[np.int64], within: npt.NDArray[np.int64], num_keys: int
+) -> _Split:
+    # Files are usually grouped by scenario and ordered within: a stable sort by key alone (timsort,
+    # linear on such runs) then leaves rows fully ordered and the three-key lexsort is not needed.
+    order = np.argsort(key_index, kind="stable")
+    k, g, w = key_index[order], group[order], within[order]
+    if not _is_sorted(k, g, w):
+        order = np.lexsort((within, group, key_index))
+        k, g, w = key_index[order], group[order], within[order]
+    key_bounds = np.searchsorted(k, np.arange(num_keys + 1, dtype=np.int64)).astype(np.int64)
+    new_group = np.ones(k.size, dtype=np.bool_)
+    new_group[1:] = (k[1:] != k[:-1]) | (g[1:] != g[:-1])
+    group_starts = np.flatnonzero(new_group).astype(np.int64)
+    dup_rows = np.flatnonzero(~new_group[1:] & (w[1:] == w[:-1])) + 1
+    duplicate_key = np.zeros(num_keys, dtype=np.bool_)
+    duplicate_key[k[dup_rows]] = True
+    return _Split(key_bounds, group_starts, k[group_starts], order, duplicate_key)
+
+
+def _appearance_rank(key_index: npt.NDArray[np.int64], codes: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """Per row, the rank of its (key, id code) pair by first appearance, so groups keep the file's order.
+
+    Hash-based (Arrow dictionary encoding), so it costs O(rows) rather than a sort.
+    """
+    if codes.size == 0:
+        return codes
+    pair = key_index * (int(codes.max()) + 1) + codes
+    return np.asarray(pc.dictionary_encode(pa.array(pair)).indices.to_numpy(), dtype=np.int64)
+
+
+def _lookup(
+    values: list[str | None], parse: type[ObjectType] | type[TrackRole] | type[TurnDirection]
+) -> npt.NDArray[np.int8]:
+    """Our enum code per dictionary value, plus a last entry (the default) that null codes (-1) index."""
+    codes = [int(parse.parse(v if v is not None else "")) for v in values]
+    return np.array([*codes, int(parse.parse(""))], dtype=np.int8)
+
+
+def _kind_lookup(values: list[str | None]) -> npt.NDArray[np.int8]:
+    out = []
+    for v in values:
+        try:
+            out.append(int(PolylineKind.parse(v)) if v is not None else -1)
+        except ValueError:
+            out.append(-1)
+    return np.array([*out, -1], dtype=np.int8)
+
+
+class TableSource:
+    """Scenarios stored as ``tracks.parquet`` + ``map.parquet`` in one folder.
+
+    Keys are the distinct ``scenario_id`` values of ``tracks.parquet``, sorted. Construction only stores
+    the path, so a source is cheap to re-open inside worker processes.
+
+    Args:
+        path: the folder holding both files.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._tracks = _Parquet(self.path / TRACKS_FILE)
+        self._map = _Parquet(self.path / MAP_FILE)
+        self._keys: list[str] | None = None
+
+    def keys(self) -> list[str]:
+        """All scenario ids in ``tracks.parquet``, sorted; raises ScenarioError if the file is unreadable."""
+        if self._keys is None:
+            f = self._tracks.file
+            if "scenario_id" not in f.schema_arrow.names:
+                raise ScenarioError(INVALID, "missing required column 'scenario_id'", path=str(self._tracks.path))
+            try:
+                ids = f.read(columns=["scenario_id"]).column("scenario_id")
+            except (OSError, pa.ArrowException) as exc:
+                raise ScenarioError(
+                    UNREADABLE, f"cannot read Parquet data: {exc}", path=str(self._tracks.path)
+                ) from exc
+            self._keys = sorted(str(v) for v in pc.unique(ids).to_pylist() if v is not None)
+        return list(self._keys)
+
+    def load(self, keys: Sequence[str]) -> Iterator[Scenario | ScenarioError]:
+        """Load scenarios in the given order; a scene that cannot be built is yielded as a ScenarioError."""
+        keys = [str(k) for k in keys]
+        for start in range(0, len(keys), LOAD_GROUP):
+            yield from self._load_group(keys[start : start + LOAD_GROUP])
+
+    def _load_group(self, keys: list[str]) -> Iterator[Scenario | ScenarioError]:
+        try:
+            hz, history, future, source = _parse_metadata(self._tracks.metadata(), self._tracks.path)
+            # A key asked for twice is read once: index_in maps a value to its first position.
+            position = {key: i for i, key in enumerate(dict.fromkeys(keys))}
+            unique = list(position)
+            track_part = self._read_tracks(unique)
+            map_part = self._read_map(unique)
+        except ScenarioError as err:
+            for key in keys:
+                yield err.located(scenario_id=key)
+            return
+        for key in keys:
+            i = position[key]
+            try:
+                tracks, city = track_part(i, key)
+                scenario = Scenario(key, tracks, map_part(i, key), hz, history, future, city, source)
+                scenario.validate()
+            except ScenarioError as err:
+                yield err.located(path=str(self.path))
+                continue
+            yield scenario
+
+    def _pass(self, f: _Parquet, columns: Sequence[str], keys: list[str]) -> tuple[pa.Table, npt.NDArray[np.int64]]:
+        table = f.read(columns, keys)
+        codes, names = _codes(table.column("scenario_id"))
+        wanted = pc.index_in(pa.array(names, pa.string()), value_set=pa.array(keys, pa.string()))
+        # One extra entry so null scenario ids (code -1) are dropped like unrequested ones.
+        per_name = np.append(np.asarray(wanted.fill_null(-1).to_numpy(), dtype=np.int64), -1)
+        key_index = per_name[codes]
+        keep = key_index >= 0
+        if keep.all():
+            return table, key_index
+        return table.filter(pa.array(keep)), key_index[keep]
+
+    def _read_tracks(self, keys: list[str]) -> _TrackPart:
+        f = self._tracks
+        columns = _present(f.names, TRACK_COLUMNS, TRACK_OPTIONAL, f.path)
+        table, key_index = self._pass(f, columns, keys)
+        track_codes, track_names = _codes(table.column("track_id"))
+        if table.column("timestep").null_count or table.column("track_id").null_count:
+            raise ScenarioError(INVALID, "null timestep or track_id", path=str(f.path))
+        ts = np.asarray(table.column("timestep").cast(pa.int64()).to_numpy(), dtype=np.int64)
+        split = _split(key_index, _appearance_rank(key_index, track_codes), ts, len(keys))
+        o = split.order
+        type_codes, type_names = _codes(table.column("object_type"))
+        role_codes, role_names = _codes(table.column("role"))
+        city_codes, city_names = (
+            _codes(table.column("city")) if "city" in table.column_names else (np.full(len(o), -1), [])
+        )
+        n = len(o)
+        return _TrackPart(
+            path=f.path,
+            split=split,
+            ids=np.array(track_names, dtype=object)[track_codes[o][split.group_starts]],
+            object_type=_lookup(type_names, ObjectType)[type_codes[o][split.group_starts]],
+            role=_lookup(role_names, TrackRole)[role_codes[o][split.group_starts]],
+            city=[city_names[c] if c >= 0 else "" for c in city_codes[o][split.group_starts]],
+            timestep=ts[o].astype(np.int32),
+            xy=np.stack([_float(table, "x", np.float64, n)[o], _float(table, "y", np.float64, n)[o]], axis=1),
+            heading=_float(table, "heading", np.float32, n)[o],
+            velocity=np.stack([_float(table, "vx", np.float32, n)[o], _float(table, "vy", np.float32, n)[o]], axis=1),
+            size=np.stack(
+                [_float(table, "length", np.float32, n)[o], _float(table, "width", np.float32, n)[o]], axis=1
+            )[split.group_starts],
+        )
+
+    def _read_map(self, keys: list[str]) -> _MapPart:
+        f = self._map
+        columns = _present(f.names, MAP_COLUMNS, MAP_OPTIONAL, f.path)
+        table, key_index = self._pass(f, columns, keys)
+        for c in ("polyline_id", "point_index"):
+            if table.column(c).null_count:
+                raise ScenarioError(INVALID, f"null {c}", path=str(f.path))
+        pid = np.asarray(table.column("polyline_id").cast(pa.int64()).to_numpy(), dtype=np.int64)
+        pid_codes = np.asarray(pc.dictionary_encode(pa.array(pid)).indices.to_numpy(), dtype=np.int64)
+        pidx = np.asarray(table.column("point_index").cast(pa.int64()).to_numpy(), dtype=np.int64)
+        split = _split(key_index, _appearance_rank(key_index, pid_codes), pidx, len(keys))
+        o, g = split.order, split.group_starts
+        n = len(o)
+        kind_codes, kind_names = _codes(table.column("kind"))
+        kinds = _kind_lookup(kind_names)[kind_codes[o][g]] if n else np.zeros(0, np.int8)
+        bad_kind = np.zeros(len(keys), dtype=np.bool_)
+        bad_kind[split.group_key[kinds < 0]] = True
+
+        def flag(name: str) -> npt.NDArray[np.bool_]:
+            if name not in table.column_names:
+                return np.zeros(len(g), dtype=np.bool_)
+            col = table.column(name).fill_null(False)
+            return np.asarray(col.to_numpy(zero_copy_only=False), dtype=np.bool_)[o][g]
+
+        if "turn_direction" in table.column_names:
+            tcodes, tnames = _codes(table.column("turn_direction"))
+            turn = _lookup(tnames, TurnDirection)[tcodes[o][g]] if n else np.zeros(0, np.int8)
+        else:
+            turn = np.zeros(len(g), dtype=np.int8)
+        if "mark_type" in table.column_names:
+            mcodes, mnames = _codes(table.column("mark_type"))
+            mark = np.array([m or "" for m in mnames] + [""], dtype=object)[mcodes[o][g]]
+        else:
+            mark = np.full(len(g), "", dtype=object)
+        return _MapPart(
+            path=f.path,
+            split=split,
+            bad_kind=bad_kind,
+            ids=pid[o][g],
+            kind=kinds,
+            xy=np.stack([_float(table, "x", np.float64, n)[o], _float(table, "y", np.float64, n)[o]], axis=1),
+            turn_direction=turn,
+            has_traffic_control=flag("has_traffic_control"),
+            is_intersection=flag("is_intersection"),
+            speed_limit=_float(table, "speed_limit", np.float32, n)[o][g],
+            mark_type=mark,
+        )
+
+
+def _group_range(split: _Split, i: int) -> tuple[int, int, int, int]:
+    """(first row, end row, first group, end group) of requested key ``i``."""
+    r0, r1 = int(split.key_bounds[i]), int(split.key_bounds[i + 1])
+    g0, g1 = np.searchsorted(split.group_starts, [r0, r1])
+    return r0, r1, int(g0), int(g1)
+
+
+@dataclass(frozen=True)
+class _TrackPart:
+    path: Path
+    split: _Split
+    ids: npt.NDArray[np.object_]
+    object_type: npt.NDArray[np.int8]
+    role: npt.NDArray[np.int8]
+    city: list[str | None]
+    timestep: npt.NDArray[np.int32]
+    xy: npt.NDArray[np.float64]
+    heading: npt.NDArray[np.float32]
+    velocity: npt.NDArray[np.float32]
+    size: npt.NDArray[np.float32]
+
+    def __call__(self, i: int, key: str) -> tuple[Tracks, str]:
+        r0, r1, g0, g1 = _group_range(self.split, i)
+        if r0 == r1:
+            raise ScenarioError(INVALID, "no track rows for this scenario", scenario_id=key, path=str(self.path))
+        if self.split.duplicate_key[i]:
+            raise ScenarioError(
+                INVALID, "a track has two rows at the same timestep", scenario_id=key, path=str(self.path)
+            )
+        offsets = np.append(self.split.group_starts[g0:g1], r1) - r0
+        tracks = Tracks(
+            ids=tuple(str(t) for t in self.ids[g0:g1]),
+            object_type=self.object_type[g0:g1],
+            role=self.role[g0:g1],
+            offsets=offsets.astype(np.int64),
+            timestep=self.timestep[r0:r1],
+            xy=self.xy[r0:r1],
+            heading=self.heading[r0:r1],
+            velocity=self.velocity[r0:r1],
+            size=self.size[g0:g1],
+        )
+        return tracks, self.city[g0] or ""
+
+
+@dataclass(frozen=True)
+class _MapPart:
+    path: Path
+    split: _Split
+    bad_kind: npt.NDArray[np.bool_]
+    ids: npt.NDArray[np.int64]
+    kind: npt.NDArray[np.int8]
+    xy: npt.NDArray[np.float64]
+    turn_direction: npt.NDArray[np.int8]
+    has_traffic_control: npt.NDArray[np.bool_]
+    is_intersection: npt.NDArray[np.bool_]
+    speed_limit: npt.NDArray[np.float32]
+    mark_type: npt.NDArray[np.object_]
+
+    def __call__(self, i: int, key: str) -> MapPolylines:
+        if self.bad_kind[i]:
+            raise ScenarioError(INVALID, "unknown or null map kind", scenario_id=key, path=str(self.path))
+        if self.split.duplicate_key[i]:
+            raise ScenarioError(
+                INVALID, "a polyline has two rows with the same point_index", scenario_id=key, path=str(self.path)
+            )
+        r0, r1, g0, g1 = _group_range(self.split, i)
+        offsets = np.append(self.split.group_starts[g0:g1], r1) - r0
+        return MapPolylines(
+            ids=self.ids[g0:g1],
+            kind=self.kind[g0:g1],
+            offsets=offsets.astype(np.int64),
+            xy=self.xy[r0:r1],
+            turn_direction=self.turn_direction[g0:g1],
+            has_traffic_control=self.has_traffic_control[g0:g1],
+            is_intersection=self.is_intersection[g0:g1],
+            speed_limit=self.speed_limit[g0:g1],
+            mark_type=tuple(str(m) for m in self.mark_type[g0:g1]),
+        )
+
+
+def _names(
+    enum: type[ObjectType] | type[TrackRole] | type[PolylineKind] | type[TurnDirection],
+) -> npt.NDArray[np.object_]:
+    values = [m.name.lower() for m in enum]
+    out = np.empty(max(int(m) for m in enum) + 1, dtype=object)
+    out[[int(m) for m in enum]] = values
+    return out
+
+
+_OBJECT_NAMES: Final = _names(ObjectType)
+_ROLE_NAMES: Final = _names(TrackRole)
+_KIND_NAMES: Final = _names(PolylineKind)
+_TURN_NAMES: Final = _names(TurnDirection)
+
+
+def _tracks_batch(scenarios: Sequence[Scenario]) -> pa.RecordBatch:
+    parts: dict[str, list[npt.NDArray[np.generic]]] = {name: [] for name in _TRACKS_SCHEMA.names}
+    for s in scenarios:
+        t = s.tracks
+        rows = np.diff(t.offsets)
+        n = int(t.offsets[-1])
+        parts["scenario_id"].append(np.full(n, s.scenario_id, dtype=object))
+        parts["city"].append(np.full(n, s.city, dtype=object))
+        parts["track_id"].append(np.repeat(np.array(t.ids, dtype=object), rows))
+        parts["object_type"].append(np.repeat(_OBJECT_NAMES[t.object_type], rows))
+        parts["role"].append(np.repeat(_ROLE_NAMES[t.role], rows))
+        parts["timestep"].append(t.timestep)
+        parts["x"].append(t.xy[:, 0])
+        parts["y"].append(t.xy[:, 1])
+        parts["heading"].append(t.heading)
+        parts["vx"].append(t.velocity[:, 0])
+        parts["vy"].append(t.velocity[:, 1])
+        parts["length"].append(np.repeat(t.size[:, 0], rows))
+        parts["width"].append(np.repeat(t.size[:, 1], rows))
+    return _batch(parts, _TRACKS_SCHEMA)
+
+
+def _map_batch(scenarios: Sequence[Scenario]) -> pa.RecordBatch:
+    parts: dict[str, list[npt.NDArray[np.generic]]] = {name: [] for name in _MAP_SCHEMA.names}
+    for s in scenarios:
+        m = s.map
+        rows = np.diff(m.offsets)
+        n = int(m.offsets[-1])
+        parts["scenario_id"].append(np.full(n, s.scenario_id, dtype=object))
+        parts["polyline_id"].append(np.repeat(m.ids, rows))
+        parts["point_index"].append(np.arange(n, dtype=np.int32) - np.repeat(m.offsets[:-1], rows).astype(np.int32))
+        parts["kind"].append(np.repeat(_KIND_NAMES[m.kind], rows))
+        parts["x"].append(m.xy[:, 0])
+        parts["y"].append(m.xy[:, 1])
+        parts["turn_direction"].append(np.repeat(_TURN_NAMES[m.turn_direction], rows))
+        parts["has_traffic_control"].append(np.repeat(m.has_traffic_control, rows))
+        parts["is_intersection"].append(np.repeat(m.is_intersection, rows))
+        parts["speed_limit"].append(np.repeat(m.speed_limit, rows))
+        mark = np.array(m.mark_type if m.mark_type else ("",) * m.num_polylines, dtype=object)
+        parts["mark_type"].append(np.repeat(mark, rows))
+    return _batch(parts, _MAP_SCHEMA)
+
+
+def _batch(parts: dict[str, list[npt.NDArray[np.generic]]], schema: pa.Schema) -> pa.RecordBatch:
+    arrays = []
+    for field in schema:
+        values = np.concatenate(parts[field.name]) if parts[field.name] else np.zeros(0)
+        arrays.append(pa.array(values, type=field.type, from_pandas=False))
+    return pa.RecordBatch.from_arrays(arrays, schema=schema)
+
+
+def write_tables(scenarios: Iterable[Scenario], out_dir: Path, *, source: str = "") -> None:
+    """Write scenarios as ``tracks.parquet`` + ``map.parquet`` in ``out_dir`` (the documented layout).
+
+    Both files are written to temporary names in ``out_dir`` and moved into place only when complete,
+    so a crash never leaves a half-written table behind. All scenarios must share hz and the time split.
+
+    Args:
+        scenarios: the scenes to write (streamed; only ``WRITE_GROUP`` are held in memory at once).
+        out_dir: destination folder (created if missing).
+        source: free-text provenance stored in the metadata.
+
+    Raises:
+        ValueError: if the scenarios disagree on hz, history_steps or future_steps.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tag = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp_tracks = out_dir / f".{TRACKS_FILE}.{tag}.tmp"
+    tmp_map = out_dir / f".{MAP_FILE}.{tag}.tmp"
+    split: tuple[float, int, int] | None = None
+    writers: tuple[pq.ParquetWriter, pq.ParquetWriter] | None = None
+    try:
+        buffer: list[Scenario] = []
+        for scenario in itertools.chain(scenarios, [None]):
+            if scenario is not None:
+                this = (float(scenario.hz), int(scenario.history_steps), int(scenario.future_steps))
+                if split is None:
+                    split = this
+                elif this != split:
+                    raise ValueError(
+                        f"write_tables: scenario {scenario.scenario_id} has hz/history/future {this}, "
+                        f"others have {split}"
+                    )
+                buffer.append(scenario)
+            if buffer and (scenario is None or len(buffer) >= WRITE_GROUP):
+                if writers is None:
+                    writers = _open_writers(tmp_tracks, tmp_map, split, source)
+                writers[0].write_batch(_tracks_batch(buffer))
+                writers[1].write_batch(_map_batch(buffer))
+                buffer = []
+        if writers is None:
+            writers = _open_writers(tmp_tracks, tmp_map, split, source)
+        for w in writers:
+            w.close()
+        writers = None
+        os.replace(tmp_tracks, out_dir / TRACKS_FILE)
+        os.replace(tmp_map, out_dir / MAP_FILE)
+    finally:
+        if writers is not None:
+            for w in writers:
+                w.close()
+        for tmp in (tmp_tracks, tmp_map):
+            tmp.unlink(missing_ok=True)
+
+
+def _open_writers(
+    tracks: Path, map_path: Path, split: tuple[float, int, int] | None, source: str
+) -> tuple[pq.ParquetWriter, pq.ParquetWriter]:
+    hz, history, future = split if split is not None else (10.0, 20, 30)
+    meta = {"hz": f"{hz:g}", "history_steps": str(history), "future_steps": str(future), "source": source}
+    return (
+        pq.ParquetWriter(tracks, _TRACKS_SCHEMA.with_metadata(meta)),
+        pq.ParquetWriter(map_path, _MAP_SCHEMA.with_metadata(meta)),
+    )

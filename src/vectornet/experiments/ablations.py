@@ -1,0 +1,116 @@
+"""VectorNet ablations (paper Tables 2 and 3): context x node completion, subgraph and global-graph depth/width.
+
+Every cell trains with the same data, seed and :class:`~vectornet.experiments.schedule.Schedule`; the
+context is applied at batch time to the one cache (:mod:`vectornet.experiments.context`). Table 3's
+(3, 64, 1, 64) row is Table 2's "map + agents, node completion" cell and runs once.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Final
+
+from vectornet.experiments.context import Context, FilteredStore, keep_categories
+from vectornet.experiments.schedule import Schedule, training_subset
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AblationCell:
+    """One trained VectorNet configuration."""
+
+    context: Context = "map+agents"
+    node_completion: bool = True
+    subgraph_layers: int = 3
+    hidden: int = 64
+    global_layers: int = 1
+    global_width: int = 64
+
+    @property
+    def key(self) -> str:
+        """A folder-safe unique name, e.g. ``map+agents_nc1_s3x64_g1x64``."""
+        return (f"{self.context}_nc{int(self.node_completion)}_s{self.subgraph_layers}x{self.hidden}"
+                f"_g{self.global_layers}x{self.global_width}")
+
+    def model_overrides(self) -> dict[str, Any]:
+        """The :class:`~vectornet.model.vectornet.ModelConfig` fields this cell sets."""
+        return {"node_completion": self.node_completion, "subgraph_layers": self.subgraph_layers,
+                "hidden": self.hidden, "global_layers": self.global_layers, "global_width": self.global_width}
+
+
+TABLE2_CELLS: Final = (
+    AblationCell("none", False),
+    AblationCell("map", False),
+    AblationCell("map+agents", False),
+    AblationCell("map", True),
+    AblationCell("map+agents", True),
+)
+TABLE3_CELLS: Final = (
+    AblationCell(subgraph_layers=1, hidden=64, global_layers=1, global_width=64),
+    AblationCell(subgraph_layers=3, hidden=64, global_layers=1, global_width=64),
+    AblationCell(subgraph_layers=3, hidden=128, global_layers=1, global_width=64),
+    AblationCell(subgraph_layers=3, hidden=64, global_layers=2, global_width=64),
+    AblationCell(subgraph_layers=3, hidden=64, global_layers=2, global_width=256),
+)
+
+
+def ablation_grid() -> list[AblationCell]:
+    """The distinct cells of Tables 2 and 3, Table 2 first (9 cells)."""
+    return list(dict.fromkeys((*TABLE2_CELLS, *TABLE3_CELLS)))
+
+
+def context_store(store: Any, context: Context) -> FilteredStore:
+    """``store`` seen with only the polylines of ``context`` (plus the target's)."""
+    return FilteredStore(store, keep_categories(context))
+
+
+def train_cell(cell: AblationCell, train: Any, val: Any, schedule: Schedule, run_dir: Path, *, hz: float = 10.0
+               ) -> dict[str, Any]:
+    """Train one cell with :func:`vectornet.train.trainer.train`; returns its final-epoch validation metrics."""
+    from vectornet.model.params import count_parameters
+    from vectornet.train.config import DataConfig, RunConfig, TrainConfig
+    from vectornet.train.trainer import train as train_vectornet
+
+    data = training_subset(train, schedule.max_train_samples, schedule.seed)
+    config = RunConfig(
+        data=DataConfig(hz=hz),
+        model={**cell.model_overrides(), "future_steps": int(val.future_steps)},
+        train=TrainConfig(epochs=schedule.epochs, batch_size=schedule.batch_size,
+                          eval_batch_size=schedule.eval_batch_size, lr=schedule.lr, lr_decay=schedule.lr_decay,
+                          lr_decay_every=schedule.lr_decay_every, seed=schedule.seed,
+                          device=schedule.device, tensorboard=False, progress=False),  # type: ignore[arg-type]
+    )
+    result = train_vectornet(config, run_dir, train_store=context_store(data, cell.context),
+                             val_store=context_store(val, cell.context))
+    last = result.history[-1]
+    metrics = {k[len("val_"):]: float(v) for k, v in last.items() if k.startswith("val_")}
+    return {"cell": asdict(cell), "key": cell.key, "metrics": metrics, "run_dir": str(run_dir),
+            "params": count_parameters(result.model), "train_samples": len(data), "seconds": result.seconds}
+
+
+def run_ablations(train: Any, val: Any, schedule: Schedule, run_root: Path, *, hz: float = 10.0,
+                  cells: list[AblationCell] | None = None) -> dict[str, Any]:
+    """Train every cell of :func:`ablation_grid` (or ``cells``) under ``run_root/<cell key>``.
+
+    Returns:
+        ``{"cells": [per-cell results], "schedule": ..., "val_samples": n}``.
+    """
+    out = []
+    for cell in cells if cells is not None else ablation_grid():
+        result = train_cell(cell, train, val, schedule, run_root / cell.key, hz=hz)
+        logger.info("ablation %s: DE@3s %.3f (%.0f s)", cell.key, result["metrics"].get("DE@3s", float("nan")),
+                    result["seconds"])
+        out.append(result)
+    return {"cells": out, "schedule": schedule.to_dict(), "val_samples": len(val)}
+
+
+def find_cell(results: dict[str, Any], cell: AblationCell) -> dict[str, float] | None:
+    """The metrics of ``cell`` in :func:`run_ablations` output, or None when it was not run."""
+    for r in results.get("cells", []):
+        if r["key"] == cell.key:
+            metrics: dict[str, float] = r["metrics"]
+            return metrics
+    return None

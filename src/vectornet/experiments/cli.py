@@ -1,0 +1,193 @@
+"""``vectornet experiment {baselines,ablations,flops,report}``: the paper's experiments from the command line.
+
+Mount into the main CLI with ``add_experiment_parser(sub)`` and dispatch ``experiment`` to
+:func:`run_experiment`; ``python -m vectornet.experiments.cli ...`` runs it standalone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Final
+
+from vectornet.experiments.baselines import ConvNetCell, convnet_grid
+from vectornet.experiments.datasets import DATASETS, WAYMO_WINDOWS
+from vectornet.experiments.schedule import Schedule
+
+# The CPU defaults of `report`: a short schedule that fits a shared 2-core machine in well under an hour.
+CPU_EPOCHS: Final = 2
+CPU_MAX_TRAIN: Final = 600
+CPU_CONVNET_MAX_TRAIN: Final = 120
+CPU_MAX_VAL: Final = 300
+DEFAULT_DATA_ROOT: Final = Path("../shared/data")
+DEFAULT_WORK_DIR: Final = Path("outputs/experiments")
+DEFAULT_RESULTS: Final = Path("docs/results")
+EXIT_USAGE: Final = 2
+
+_BASELINES_EXAMPLES: Final = """examples:
+  # constant velocity, nearest neighbour, LSTM ED and the ConvNet r100 on a CPU-sized budget
+  vectornet experiment baselines --dataset argoverse1 --epochs 2 --max-train-samples 2000 \\
+      --convnet-max-train-samples 300
+  # Table 1's eight ConvNet cells with the paper's 25-epoch schedule on a GPU
+  vectornet experiment baselines --dataset argoverse1 --convnet-grid paper --epochs 25 --device cuda
+  # any product of resolutions, kernels and crops
+  vectornet experiment baselines --convnet-grid custom --resolutions 100 200 --kernels 3 5 --crops 1x1 traj
+"""
+_ABLATIONS_EXAMPLES: Final = """examples:
+  # Tables 2 and 3 (9 distinct cells), same data, seed and schedule for every cell
+  vectornet experiment ablations --dataset argoverse1 --epochs 2 --max-train-samples 2000
+  vectornet experiment ablations --dataset waymo --epochs 25 --device cuda
+"""
+_FLOPS_EXAMPLES: Final = """examples:
+  # Table 4: VectorNet per target and vs n targets, the R18 variants; a multiply-add is 2 FLOPs
+  vectornet experiment flops --output docs/results
+"""
+_REPORT_EXAMPLES: Final = """examples:
+  # everything on a short CPU schedule, then docs/results.md
+  vectornet experiment report
+  # only re-render docs/results.md from the JSON in docs/results/
+  vectornet experiment report --render-only
+  # keep existing results (e.g. from benchmarks/gpu.sh), run only what is missing
+  vectornet experiment report --reuse
+"""
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the examples' layout and shows defaults."""
+
+
+def _common(p: argparse.ArgumentParser, *, epochs: int, max_train: int | None = None, conv_max: int | None = None,
+            max_val: int | None = None) -> None:
+    p.add_argument("--data-root", type=Path, default=DEFAULT_DATA_ROOT, help="folder with argoverse1/ and waymo/")
+    p.add_argument("--work-dir", type=Path, default=DEFAULT_WORK_DIR, help="caches and run folders (outside git)")
+    p.add_argument("--epochs", type=int, default=epochs, help="training epochs (the paper: 25)")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--max-train-samples", type=int, default=max_train,
+                   help="train on a seeded random subset of this many samples (default: all)")
+    p.add_argument("--convnet-max-train-samples", type=int, default=conv_max,
+                   help="smaller training subset for the ConvNet (default: --max-train-samples)")
+    p.add_argument("--max-val-samples", type=int, default=max_val,
+                   help="validate on a seeded random subset of this many samples (default: all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--waymo-windows", type=int, nargs="+", default=list(WAYMO_WINDOWS),
+                   help="current steps of the Waymo windows (11 history steps ending there, 30 future steps)")
+    p.add_argument("--synthetic-scenes", type=int, nargs=2, default=[40, 12], metavar=("TRAIN", "VAL"),
+                   help="scene counts of the synthetic dataset")
+
+
+def _convnet_args(p: argparse.ArgumentParser, default_grid: str) -> None:
+    p.add_argument("--convnet-grid", default=default_grid, choices=["paper", "full", "custom", "none"],
+                   help="paper: Table 1's 8 cells; full: r100/200/400 x k3/5/7 x 4 crops; custom: the lists below")
+    p.add_argument("--resolutions", type=int, nargs="+", default=[100])
+    p.add_argument("--kernels", type=int, nargs="+", default=[3])
+    p.add_argument("--crops", nargs="+", default=["1x1"], choices=["1x1", "3x3", "5x5", "traj"])
+
+
+def add_experiment_parser(subparsers: Any) -> None:
+    """Add ``experiment`` (``baselines``, ``ablations``, ``flops``, ``report``) to an argparse ``subparsers``."""
+    top = subparsers.add_parser(
+        "experiment", help="reproduce the paper's experiments (Tables 1-5) and write docs/results.md",
+        description="Reproduce the paper's experiments: baselines, rasterized ConvNet, ablations, FLOPs, report.",
+        formatter_class=_Formatter, epilog=_REPORT_EXAMPLES)
+    sub = top.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
+
+    def add(name: str, help_: str, epilog: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help_, description=help_, epilog=epilog,  # type: ignore[no-any-return]
+                              formatter_class=_Formatter)
+
+    p = add("baselines", "constant velocity, nearest neighbour, LSTM ED, rasterized ConvNet", _BASELINES_EXAMPLES)
+    _common(p, epochs=CPU_EPOCHS)
+    p.add_argument("--dataset", default="argoverse1", choices=DATASETS)
+    p.add_argument("--output", type=Path, default=DEFAULT_RESULTS, help="results folder (<dataset>/baselines.json)")
+    _convnet_args(p, "custom")
+
+    p = add("ablations", "VectorNet context / node completion / depth / width (Tables 2, 3)", _ABLATIONS_EXAMPLES)
+    _common(p, epochs=CPU_EPOCHS)
+    p.add_argument("--dataset", default="argoverse1", choices=DATASETS)
+    p.add_argument("--output", type=Path, default=DEFAULT_RESULTS, help="results folder (<dataset>/ablations.json)")
+
+    p = add("flops", "FLOPs and parameters of VectorNet and the ResNet-18 variants (Table 4)", _FLOPS_EXAMPLES)
+    _common(p, epochs=CPU_EPOCHS)
+    p.add_argument("--output", type=Path, default=DEFAULT_RESULTS, help="results folder (flops.json)")
+
+    p = add("report", "run the experiments (short CPU schedule by default) and write docs/results.md",
+            _REPORT_EXAMPLES)
+    _common(p, epochs=CPU_EPOCHS, max_train=CPU_MAX_TRAIN, conv_max=CPU_CONVNET_MAX_TRAIN, max_val=CPU_MAX_VAL)
+    p.add_argument("--datasets", nargs="+", default=["argoverse1", "waymo"], choices=DATASETS)
+    p.add_argument("--output", type=Path, default=Path("docs/results.md"), help="the markdown report")
+    p.add_argument("--results-dir", type=Path, default=DEFAULT_RESULTS, help="JSON and PNG results")
+    p.add_argument("--reuse", action="store_true", help="keep existing results files, run only what is missing")
+    p.add_argument("--render-only", action="store_true", help="run nothing, render from the results files")
+    _convnet_args(p, "custom")
+
+
+def _setup(args: argparse.Namespace, results_dir: Path, command: str) -> Any:
+    from vectornet.experiments.report import ExperimentSetup
+
+    schedule = Schedule(epochs=args.epochs, batch_size=args.batch_size, max_train_samples=args.max_train_samples,
+                        convnet_max_train_samples=args.convnet_max_train_samples,
+                        max_val_samples=args.max_val_samples, seed=args.seed, device=args.device)
+    cells: tuple[ConvNetCell, ...] = ()
+    if hasattr(args, "convnet_grid"):
+        cells = convnet_grid(args.convnet_grid, args.resolutions, args.kernels, args.crops)
+    return ExperimentSetup(data_root=args.data_root, results_dir=results_dir, work_dir=args.work_dir,
+                           schedule=schedule, convnet_cells=cells, command=command,
+                           waymo_windows=tuple(args.waymo_windows),
+                           synthetic_scenes=(args.synthetic_scenes[0], args.synthetic_scenes[1]))
+
+
+def run_experiment(args: argparse.Namespace, argv: Sequence[str] | None = None) -> int:
+    """Run the parsed ``experiment`` subcommand; returns the exit status."""
+    from vectornet.experiments import report
+
+    words = list(sys.argv[1:] if argv is None else argv)
+    command = "vectornet " + shlex.join(words[words.index("experiment"):] if "experiment" in words else
+                                        ["experiment", *words])
+    name = args.experiment
+    if name == "report":
+        setup = _setup(args, args.results_dir, command)
+        report.run_report(setup, args.output, args.datasets, reuse=args.reuse, render_only=args.render_only)
+        print(f"wrote {args.output} (results in {args.results_dir})")
+        return 0
+    setup = _setup(args, args.output, command)
+    if name == "baselines":
+        out = report.run_dataset_baselines(setup, args.dataset)
+        from vectornet.train.evaluate import format_table
+
+        print(format_table(out["methods"]))
+    elif name == "ablations":
+        out = report.run_dataset_ablations(setup, args.dataset)
+        for r in out["cells"]:
+            print(f"{r['key']}: " + ", ".join(f"{k}={v:.3f}" for k, v in r["metrics"].items() if k != "samples"))
+    else:
+        out = report.run_flops(setup)
+        vn = out["vectornet"]
+        print(f"VectorNet: {vn['gflops_per_target']:.4f} GFLOPs per target, {vn['params']} parameters")
+        from vectornet.baselines.flops import markdown_table
+
+        print(markdown_table(out["resnet"]))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Standalone entry point: ``python -m vectornet.experiments.cli SUBCOMMAND ...``."""
+    parser = argparse.ArgumentParser(prog="vectornet", formatter_class=_Formatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    add_experiment_parser(sub)
+    words = ["experiment", *(sys.argv[1:] if argv is None else argv)]
+    args = parser.parse_args(words)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        return run_experiment(args, words)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"vectornet experiment {args.experiment}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

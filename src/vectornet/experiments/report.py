@@ -1,0 +1,411 @@
+"""One command from data to ``docs/results.md``: baselines, ablations, FLOPs, curves, findings.
+
+Results are JSON under the results folder (``<dataset>/baselines.json``, ``<dataset>/ablations.json``,
+``flops.json``), each with the command, data, protocol, schedule and hardware that produced it; the markdown
+report and the PNG training curves are rendered from those files only, so ``--reuse`` can re-render or
+fill in missing experiments (for example after ``benchmarks/gpu.sh``) without rerunning the others. The
+findings are written from the measured numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import platform
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import torch
+
+from vectornet.experiments.ablations import TABLE2_CELLS, AblationCell, find_cell, run_ablations
+from vectornet.experiments.baselines import ConvNetCell, run_baselines
+from vectornet.experiments.datasets import dataset_spec, load_dataset
+from vectornet.experiments.flops import flops_table, is_linear
+from vectornet.experiments.paper import PAPER_TRAIN_SIZE, paper_dataset
+from vectornet.experiments.schedule import METRICS_CSV, Schedule, read_metrics_csv, validation_subset
+from vectornet.experiments.tables import (
+    DATASET_LABELS,
+    best_convnet,
+    growth_table,
+    table1,
+    table2,
+    table3,
+    table4,
+    table5,
+)
+
+logger = logging.getLogger(__name__)
+
+BASELINES_JSON: Final = "baselines.json"
+ABLATIONS_JSON: Final = "ablations.json"
+FLOPS_JSON: Final = "flops.json"
+STRONG_GAIN: Final = 0.10  # "helps a lot": at least a 10% lower DE@3s
+
+
+@dataclass(frozen=True)
+class ExperimentSetup:
+    """Where data, caches and results live, and how every experiment is run.
+
+    Attributes:
+        data_root: folder with ``argoverse1/`` and ``waymo/`` (the shared data layout).
+        results_dir: JSON and PNG results (``docs/results``).
+        work_dir: caches and run folders (checkpoints, metrics.csv); outside git.
+        schedule: the training schedule of every trained method.
+        convnet_cells: the ConvNet variants to train.
+        command: the command line that produced the results (recorded in every JSON).
+        waymo_windows: current steps of the Waymo windows.
+        synthetic_scenes: (train, val) scenes of the synthetic dataset.
+    """
+
+    data_root: Path
+    results_dir: Path
+    work_dir: Path
+    schedule: Schedule
+    convnet_cells: tuple[ConvNetCell, ...] = (ConvNetCell(100, 3, "1x1"),)
+    command: str = ""
+    waymo_windows: tuple[int, ...] = (10, 30, 50)
+    synthetic_scenes: tuple[int, int] = field(default=(40, 12))
+
+
+def hardware() -> str:
+    """One line describing the machine and the device of the runs."""
+    gpu = f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ", no GPU"
+    return (f"{platform.machine()} {platform.processor() or 'CPU'}, {os.cpu_count()} cores{gpu}; "
+            f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+
+
+def _clean(value: Any) -> Any:
+    """NaN/inf to None so the files are strict JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Mapping):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+def _restore(value: Any) -> Any:
+    if value is None:
+        return math.nan
+    if isinstance(value, Mapping):
+        return {k: _restore(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_restore(v) for v in value]
+    return value
+
+
+def write_json(path: Path, payload: Mapping[str, Any]) -> None:
+    """Write strict JSON atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(_clean(payload), indent=2, allow_nan=False) + "\n")
+    tmp.replace(path)
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    """Read a results file (missing metrics come back as NaN)."""
+    try:
+        loaded: dict[str, Any] = _restore(json.loads(path.read_text()))
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: unreadable results file ({exc})") from exc
+    return loaded
+
+
+def _provenance(setup: ExperimentSetup, dataset: str, train: Any, val: Any, seconds: float) -> dict[str, Any]:
+    spec = dataset_spec(dataset, windows=setup.waymo_windows, synthetic_scenes=setup.synthetic_scenes)
+    data = "synthetic (in memory)" if dataset == "synthetic" else str(setup.data_root / dataset)
+    return {"command": setup.command, "dataset": dataset, "data": data, "protocol": spec.protocol,
+            "schedule": setup.schedule.to_dict(), "schedule_text": setup.schedule.describe(), "hardware": hardware(),
+            "train_samples_available": len(train), "train_scenarios": len(set(train.scenario_ids.tolist())),
+            "val_samples": len(val), "seconds": seconds,
+            "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+
+
+def _stores(setup: ExperimentSetup, dataset: str) -> tuple[Any, Any]:
+    spec = dataset_spec(dataset, windows=setup.waymo_windows, synthetic_scenes=setup.synthetic_scenes)
+    train, val = load_dataset(spec, setup.data_root, setup.work_dir / "caches")
+    return train, validation_subset(val, setup.schedule)
+
+
+def run_dataset_baselines(setup: ExperimentSetup, dataset: str) -> dict[str, Any]:
+    """Run the baselines on ``dataset`` and write ``<results>/<dataset>/baselines.json``."""
+    train, val = _stores(setup, dataset)
+    t0 = time.perf_counter()
+    out = run_baselines(train, val, setup.schedule, setup.work_dir / "runs" / dataset / "baselines",
+                        dataset=dataset, cells=setup.convnet_cells)
+    out["provenance"] = _provenance(setup, dataset, train, val, time.perf_counter() - t0)
+    write_json(setup.results_dir / dataset / BASELINES_JSON, out)
+    return out
+
+
+def run_dataset_ablations(setup: ExperimentSetup, dataset: str, cells: list[AblationCell] | None = None
+                          ) -> dict[str, Any]:
+    """Run the VectorNet ablations on ``dataset`` and write ``<results>/<dataset>/ablations.json``."""
+    train, val = _stores(setup, dataset)
+    t0 = time.perf_counter()
+    out = run_ablations(train, val, setup.schedule, setup.work_dir / "runs" / dataset / "ablations", cells=cells)
+    out["provenance"] = _provenance(setup, dataset, train, val, time.perf_counter() - t0)
+    write_json(setup.results_dir / dataset / ABLATIONS_JSON, out)
+    return out
+
+
+def run_flops(setup: ExperimentSetup) -> dict[str, Any]:
+    """Compute Table 4's FLOPs and parameters and write ``<results>/flops.json``."""
+    out = flops_table()
+    out["provenance"] = {"command": setup.command, "hardware": hardware(),
+                         "data": "paper_average_sample (the paper's average in-house scene)"}
+    write_json(setup.results_dir / FLOPS_JSON, out)
+    return out
+
+
+def load_results(results_dir: Path, datasets: Sequence[str]) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """Every results file present: ``({dataset: {"baselines": ..., "ablations": ...}}, flops)``."""
+    results: dict[str, dict[str, Any]] = {}
+    for d in datasets:
+        entry = {}
+        for key, name in (("baselines", BASELINES_JSON), ("ablations", ABLATIONS_JSON)):
+            path = results_dir / d / name
+            if path.is_file():
+                entry[key] = read_json(path)
+        results[d] = entry
+    flops_path = results_dir / FLOPS_JSON
+    return results, read_json(flops_path) if flops_path.is_file() else {}
+
+
+# Findings.
+
+def _de3(metrics: Mapping[str, float] | None) -> float:
+    return float(metrics.get("DE@3s", math.nan)) if metrics else math.nan
+
+
+def _gain(before: float, after: float) -> float:
+    """Relative reduction of the error (positive: ``after`` is better)."""
+    return (before - after) / before if before > 0 else math.nan
+
+
+def _verdict(ok: bool | None) -> str:
+    return "**not measured**" if ok is None else ("**confirmed**" if ok else "**not confirmed**")
+
+
+def _table2_metrics(results: Mapping[str, Any], context: str, nc: bool) -> Mapping[str, float] | None:
+    c = next(c for c in TABLE2_CELLS if c.context == context and c.node_completion == nc)
+    return find_cell(results.get("ablations", {}), c)
+
+
+def findings(results: Mapping[str, Mapping[str, Any]], flops: Mapping[str, Any], dataset: str) -> list[str]:
+    """The paper's qualitative claims checked against our numbers for one dataset (generated sentences)."""
+    res = results.get(dataset, {})
+    label = DATASET_LABELS.get(dataset, dataset)
+    out: list[str] = []
+    none, map_no, all_no = (_table2_metrics(res, c, False) for c in ("none", "map", "map+agents"))
+    map_yes, all_yes = (_table2_metrics(res, c, True) for c in ("map", "map+agents"))
+    if none and map_no:
+        g = _gain(_de3(none), _de3(map_no))
+        strength = "a lot" if g >= STRONG_GAIN else ("a little" if g > 0 else "not at all")
+        out.append(f"{label}: map context helps a lot: {_verdict(g >= STRONG_GAIN)}; DE@3s {_de3(none):.2f} m "
+                   f"(no context) -> {_de3(map_no):.2f} m (map), {g:+.1%}, i.e. it helps {strength}.")
+    else:
+        out.append(f"{label}: map context helps a lot: {_verdict(None)}.")
+    pairs = [(a, b, nc) for a, b, nc in ((map_no, all_no, "without"), (map_yes, all_yes, "with")) if a and b]
+    if pairs:
+        gains = [(_gain(_de3(a), _de3(b)), nc) for a, b, nc in pairs]
+        text = "; ".join(f"{nc} node completion {_de3(a):.2f} -> {_de3(b):.2f} m ({g:+.1%})"
+                         for (a, b, nc), (g, _) in zip(pairs, gains, strict=True))
+        out.append(f"{label}: other agents help a little more: {_verdict(all(g > 0 for g, _ in gains))}; "
+                   f"DE@3s map -> map + agents, {text}.")
+    else:
+        out.append(f"{label}: other agents help a little more: {_verdict(None)}.")
+    nc_pairs = [(ctx, a, b) for ctx, a, b in (("map", map_no, map_yes), ("map + agents", all_no, all_yes)) if a and b]
+    if nc_pairs:
+        parts, oks = [], []
+        for ctx, a, b in nc_pairs:
+            g1 = _gain(a["DE@1s"], b["DE@1s"])
+            g3 = _gain(a["DE@3s"], b["DE@3s"])
+            oks.append(g3 > 0 and g3 > g1)
+            parts.append(f"{ctx}: DE@1s {g1:+.1%}, DE@3s {g3:+.1%}")
+        out.append(f"{label}: node completion helps, most at long horizons: {_verdict(all(oks))}; gains from node "
+                   f"completion: {'; '.join(parts)}.")
+    else:
+        out.append(f"{label}: node completion helps at long horizons: {_verdict(None)}.")
+    best = best_convnet(results, dataset)
+    if paper_dataset(dataset) == "argoverse1" and dataset != "synthetic":
+        if best and all_yes:
+            vn_g = flops.get("vectornet", {}).get("gflops_per_target", math.nan)
+            conv_g = next((r.get("gflops", math.nan) for r in res.get("baselines", {}).get("convnet", [])
+                           if r["name"] == best[0]), math.nan)
+            ok = _de3(all_yes) < _de3(best[1])
+            out.append(f"{label}: VectorNet beats the best ConvNet with a fraction of its FLOPs: {_verdict(ok)}; "
+                       f"DE@3s {_de3(all_yes):.2f} m (VectorNet, map + agents, node completion) vs "
+                       f"{_de3(best[1]):.2f} m ({best[0]}), {vn_g:.3f} vs {conv_g:.2f} GFLOPs per target "
+                       f"({vn_g / conv_g:.1%} of the ConvNet's).")
+        else:
+            out.append(f"{label}: VectorNet beats the best ConvNet: {_verdict(None)}.")
+    return out
+
+
+# Curves.
+
+def _runs(res: Mapping[str, Any]) -> dict[str, Path]:
+    runs = {name: Path(p) for name, p in res.get("baselines", {}).get("runs", {}).items()}
+    for r in res.get("ablations", {}).get("cells", []):
+        runs[f"VectorNet {r['key']}"] = Path(r["run_dir"])
+    return {n: p for n, p in runs.items() if (p / METRICS_CSV).is_file()}
+
+
+def plot_curves(res: Mapping[str, Any], path: Path, title: str) -> bool:
+    """Validation DE@3s and training loss per epoch of every run with a metrics.csv; False when none has one."""
+    runs = _runs(res)
+    if not runs:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_de, ax_loss) = plt.subplots(1, 2, figsize=(13, 4.8))
+    for name, run in sorted(runs.items()):
+        rows = read_metrics_csv(run / METRICS_CSV)
+        epochs = [r["epoch"] for r in rows]
+        style = "-" if name.startswith("VectorNet") else "--"
+        ax_de.plot(epochs, [r.get("val_DE@3s", math.nan) for r in rows], style, marker="o", ms=3, label=name)
+        ax_loss.plot(epochs, [r.get("train_loss", math.nan) for r in rows], style, marker="o", ms=3, label=name)
+    ax_de.set(xlabel="epoch", ylabel="validation DE@3s (m)", title=f"{title}: validation DE@3s")
+    ax_loss.set(xlabel="epoch", ylabel="training loss", title="training loss (VectorNet: NLL + node; others: MSE)")
+    ax_loss.set_yscale("symlog")
+    ax_de.legend(fontsize=6, loc="upper right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+# The document.
+
+def _provenance_lines(res: Mapping[str, Any]) -> list[str]:
+    lines = []
+    for key in ("baselines", "ablations"):
+        p = res.get(key, {}).get("provenance")
+        if not p:
+            continue
+        lines += [
+            f"- **{key}**: `{p['command']}`",
+            f"  - data: `{p['data']}`; {p['protocol']}",
+            f"  - samples: {p['train_samples_available']} training samples available, {p['val_samples']} validation",
+            f"  - schedule: {p['schedule_text']}",
+            f"  - hardware: {p['hardware']}; {p['seconds'] / 60:.1f} min, finished {p['finished']}",
+        ]
+    return lines
+
+
+def _train_size_note(res: Mapping[str, Any], dataset: str) -> str:
+    sizes = [int(v) for v in res.get("baselines", {}).get("train_samples", {}).values()]
+    sizes += [int(r["train_samples"]) for r in res.get("ablations", {}).get("cells", [])]
+    if not sizes:
+        return ""
+    paper = PAPER_TRAIN_SIZE[paper_dataset(dataset)]
+    schedule = res.get("ablations", res.get("baselines", {})).get("provenance", {}).get("schedule", {})
+    steps = ""
+    if schedule:
+        per_epoch = [math.ceil(n / schedule["batch_size"]) for n in sizes]
+        steps = f" Optimizer steps per trained run: {min(per_epoch) * schedule['epochs']}-" \
+                f"{max(per_epoch) * schedule['epochs']} (the paper: 25 epochs over its whole training set)."
+    scenes = res.get("baselines", res.get("ablations", {})).get("provenance", {}).get("train_scenarios")
+    unit = "sequences" if paper_dataset(dataset) == "argoverse1" else "trajectories"
+    scene_text = f", {paper / scenes:,.0f}x our {scenes:,} training scenes" if scenes else ""
+    return (f"Trained on {min(sizes)}-{max(sizes)} samples (nearest neighbour: its whole training set); the paper "
+            f"trained on {paper:,.0f} {unit} ({paper / max(sizes):,.0f}x our largest training subset"
+            f"{scene_text}).{steps}")
+
+
+def render_report(results_dir: Path, doc_path: Path, datasets: Sequence[str], *, command: str = "") -> str:
+    """Write the markdown report from the results files (and the curve PNGs beside them); returns the text."""
+    datasets = list(dict.fromkeys(datasets))
+    results, flops = load_results(results_dir, datasets)
+    present = [d for d in datasets if results.get(d)]
+    rel = os.path.relpath(results_dir, doc_path.parent)
+    lines = [
+        "# Reproducing the VectorNet paper's experiments",
+        "",
+        f"Generated by `{command}` from the JSON files in `{rel}/` (each records the command, data, protocol, "
+        "schedule and hardware that produced it). Every cell reads **ours / paper**; \"—\" is not run / not "
+        "reported. Our Waymo Open Motion subset under the paper's in-house protocol stands in for the paper's "
+        "in-house dataset. The paper trained on far more data (Argoverse: 211K sequences, about 60x the 3,552 "
+        "Argoverse training scenes available here; in-house: 2.2M trajectories; the exact ratio of every run is given "
+        "below) and with the full 25-epoch schedule; numbers from a reduced schedule are not expected to match it. "
+        "Metrics: ADE and DE@ts in metres on the validation split, "
+        "K=1 (the most likely trajectory).",
+        "",
+        "## How the numbers were produced",
+        "",
+    ]
+    for d in present:
+        lines += [f"### {DATASET_LABELS.get(d, d)}", "", *_provenance_lines(results[d]),
+                  f"- {_train_size_note(results[d], d)}", ""]
+    if flops:
+        lines += ["### FLOPs", "", f"- `{flops['provenance']['command']}` on {flops['provenance']['data']}; "
+                  f"{flops['convention']}; hardware: {flops['provenance']['hardware']}", ""]
+    lines += ["## Findings (generated from the measured numbers)", ""]
+    lines += [f"- {f}" for d in present for f in findings(results, flops, d)]
+    if flops:
+        growth = flops.get("vectornet", {}).get("growth", [])
+        lin = is_linear(growth) if growth else False
+        lines.append(f"- FLOPs grow linearly with the number of targets n: {_verdict(lin)} "
+                     f"({len(growth)} values of n measured).")
+    lines += ["", "## Table 5: K=1 comparison (paper: Argoverse test set; ours: validation)", ""]
+    for d in present:
+        lines += [f"### {DATASET_LABELS.get(d, d)}", "", table5(results, d), ""]
+    lines += ["## Table 1: ConvNet resolution, kernel and crop", "", table1(results, present), "",
+              "## Table 2: VectorNet context and node completion", "", table2(results, present), "",
+              "## Table 3: VectorNet depth and width", "", table3(results, present), ""]
+    if flops:
+        vn = flops["vectornet"]
+        lines += ["## Table 4: FLOPs and parameters (decoder excluded; a multiply-add is 2 FLOPs)", "",
+                  table4(results, flops, present), "",
+                  f"VectorNet per target on the paper's average scene: {vn['gflops_per_target']:.4f} GFLOPs "
+                  f"(paper 0.041), {vn['params']:,} parameters (paper 72K; breakdown {vn['params_breakdown']}).", "",
+                  "### VectorNet FLOPs vs the number of targets", "", growth_table(flops), ""]
+    lines += ["## All baseline metrics", ""]
+    from vectornet.train.evaluate import format_table
+
+    for d in present:
+        methods = results[d].get("baselines", {}).get("methods")
+        if methods:
+            lines += [f"### {DATASET_LABELS.get(d, d)}", "", format_table(methods), ""]
+    lines += ["## Training curves", ""]
+    for d in present:
+        png = results_dir / f"curves_{d}.png"
+        if plot_curves(results[d], png, DATASET_LABELS.get(d, d)):
+            lines += [f"![{d} training curves]({os.path.relpath(png, doc_path.parent)})", ""]
+    text = "\n".join(lines).rstrip() + "\n"
+    doc_path.parent.mkdir(parents=True, exist_ok=True)
+    doc_path.write_text(text)
+    return text
+
+
+def run_report(setup: ExperimentSetup, doc_path: Path, datasets: Sequence[str], *, reuse: bool = False,
+               render_only: bool = False) -> str:
+    """Run whatever is missing (everything unless ``reuse``), then render the report.
+
+    Args:
+        setup: data, schedule and output folders.
+        doc_path: the markdown file to write (``docs/results.md``).
+        datasets: datasets to run and report.
+        reuse: keep results files that already exist instead of rerunning them.
+        render_only: run nothing; render from the existing files.
+    """
+    if not render_only:
+        for d in datasets:
+            if not (reuse and (setup.results_dir / d / BASELINES_JSON).is_file()):
+                run_dataset_baselines(setup, d)
+            if not (reuse and (setup.results_dir / d / ABLATIONS_JSON).is_file()):
+                run_dataset_ablations(setup, d)
+        if not (reuse and (setup.results_dir / FLOPS_JSON).is_file()):
+            run_flops(setup)
+    return render_report(setup.results_dir, doc_path, datasets, command=setup.command)

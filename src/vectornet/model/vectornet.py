@@ -1,0 +1,152 @@
+"""VectorNet (Gao et al., CVPR 2020): polyline subgraphs, a global interaction graph, and the decoders.
+
+Forward pass on a ragged :class:`~vectornet.data.sample.Batch`:
+
+1. :class:`~vectornet.model.subgraph.PolylineSubgraph` encodes every polyline (§3.2);
+2. the polyline features are L2-normalised per polyline (over the feature axis, §3.5), masked polylines (node
+   completion, §3.4) are zeroed, and the identifier embedding is concatenated (§3.4);
+3. :class:`~vectornet.model.global_graph.GlobalGraph` attends within each scene (§3.3), computing only the target
+   rows (plus the masked rows when training with node completion) in its last layer;
+4. :class:`~vectornet.model.decoder.TrajectoryDecoder` decodes the target rows, ``φ_node`` the masked rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from vectornet.data.sample import Batch
+from vectornet.model.decoder import TrajectoryDecoder
+from vectornet.model.global_graph import ID_FEATURES, GlobalGraph, QueryLayout, SceneLayout, identifier_embedding
+from vectornet.model.node_completion import NodeCompletionHead, sample_node_mask
+from vectornet.model.subgraph import PolylineSubgraph
+from vectornet.vectorize.features import NUM_FEATURES
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture and auxiliary-task settings (defaults: the paper's §4.1.4 model)."""
+
+    in_features: int = NUM_FEATURES
+    hidden: int = 64
+    subgraph_layers: int = 3
+    global_layers: int = 1
+    global_width: int = 64
+    heads: int = 1
+    scaled_attention: bool = False
+    future_steps: int = 30
+    modes: int = 1
+    decoder_hidden: int = 64
+    node_completion: bool = True
+    mask_ratio: float = 0.15
+    node_loss_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        positive = ("in_features", "hidden", "subgraph_layers", "global_layers", "global_width", "heads",
+                    "future_steps", "modes", "decoder_hidden")
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"ModelConfig.{name} must be a positive integer, got {value!r}")
+        if self.global_width % self.heads:
+            raise ValueError(f"ModelConfig.global_width={self.global_width} is not divisible by heads={self.heads}")
+        if not 0.0 <= self.mask_ratio <= 1.0:
+            raise ValueError(f"ModelConfig.mask_ratio must be in [0, 1], got {self.mask_ratio}")
+        if self.node_loss_weight < 0.0:
+            raise ValueError(f"ModelConfig.node_loss_weight must be >= 0, got {self.node_loss_weight}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-serialisable dict."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a typo must not silently fall back to a default)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown ModelConfig keys {unknown}; expected a subset of {sorted(known)}")
+        return cls(**data)
+
+
+@dataclass
+class Prediction:
+    """Model outputs for a batch of ``B`` targets (target frame)."""
+
+    trajectories: torch.Tensor  # [B, K, T, 2] positions
+    log_scale: torch.Tensor  # [B, K, T] log sigma of an isotropic Gaussian per step
+    mode_logits: torch.Tensor  # [B, K]
+    attention: torch.Tensor  # [sum P] each target's last-layer attention over its scene, mean over heads
+    node_pred: torch.Tensor | None  # [M, hidden] recovered features of the masked polylines
+    node_target: torch.Tensor | None  # [M, hidden] their (normalised, not detached) original features
+
+
+class VectorNet(nn.Module):
+    """The hierarchical graph network and its decoders.
+
+    Args:
+        config: the architecture (see :class:`ModelConfig`).
+    """
+
+    def __init__(self, config: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or ModelConfig()
+        self.subgraph = PolylineSubgraph(config.in_features, config.hidden, config.subgraph_layers)
+        self.global_graph = GlobalGraph(
+            config.hidden + ID_FEATURES, config.global_width, config.global_layers, config.heads,
+            config.scaled_attention,
+        )
+        self.decoder = TrajectoryDecoder(config.global_width, config.decoder_hidden, config.future_steps, config.modes)
+        self.node_head = (
+            NodeCompletionHead(config.global_width, config.hidden, config.hidden) if config.node_completion else None
+        )
+
+    def sample_node_mask(self, batch: Batch, generator: torch.Generator) -> torch.Tensor:
+        """A ``[sum P]`` bool mask of ``mask_ratio`` of each scene's non-target polylines (seeded by ``generator``)."""
+        return sample_node_mask(
+            batch.polyline_scene, batch.polyline_offsets, batch.target_polyline, self.config.mask_ratio, generator
+        )
+
+    def forward(self, batch: Batch, node_mask: torch.Tensor | None = None) -> Prediction:
+        """Predict every target's future; with ``node_mask`` also recover the masked polylines' features."""
+        if batch.vectors.shape[-1] != self.config.in_features:
+            raise ValueError(
+                f"batch vectors have {batch.vectors.shape[-1]} features, the model expects {self.config.in_features}"
+            )
+        num_scenes = batch.num_scenes
+        polylines = F.normalize(self.subgraph(batch.vectors, batch.vector_polyline, batch.num_polylines), dim=1)
+        layout = SceneLayout.build(batch.polyline_scene, batch.polyline_offsets)
+        node_target: torch.Tensor | None = None
+        if node_mask is None:
+            queries = QueryLayout.targets(batch.target_polyline)
+            masked_rows = None
+        else:
+            masked_rows = self._masked_rows(batch, node_mask)
+            node_target = polylines.index_select(0, masked_rows)
+            polylines = polylines.masked_fill(node_mask.unsqueeze(1), 0.0)
+            rows = torch.cat([batch.target_polyline, masked_rows])
+            queries = QueryLayout.of_rows(rows, batch.polyline_scene, num_scenes)
+        nodes = torch.cat([polylines, identifier_embedding(batch.polyline_id_xy)], dim=1)
+        out, weights = self.global_graph(nodes, layout, queries)
+        trajectories, log_scale, mode_logits = self.decoder(out[:num_scenes])
+        attention = weights[:num_scenes].reshape(-1).index_select(0, layout.flat)
+        node_pred = None
+        if masked_rows is not None and self.node_head is not None:
+            node_pred = self.node_head(out[num_scenes:])
+        return Prediction(trajectories, log_scale, mode_logits, attention, node_pred, node_target)
+
+    def _masked_rows(self, batch: Batch, node_mask: torch.Tensor) -> torch.Tensor:
+        if self.node_head is None:
+            raise ValueError("a node_mask was given but the model was built with node_completion=False")
+        if node_mask.dtype != torch.bool or node_mask.shape != (batch.num_polylines,):
+            raise ValueError(
+                f"node_mask must be a bool tensor of shape ({batch.num_polylines},), "
+                f"got {node_mask.dtype} {tuple(node_mask.shape)}"
+            )
+        if bool(node_mask.index_select(0, batch.target_polyline).any()):
+            raise ValueError("node_mask must not mask a target polyline")
+        return node_mask.nonzero().squeeze(1)

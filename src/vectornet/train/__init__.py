@@ -1,0 +1,1 @@
+"""Training, evaluation and prediction: configuration, checkpoints, the training loop, DDP plumbing."""

@@ -1,0 +1,132 @@
+"""Checkpoints: tensors and plain Python types only, written atomically, loaded with ``weights_only=True``.
+
+A checkpoint is a dict with ``format`` (:data:`CHECKPOINT_FORMAT`), ``model_config`` (the
+:class:`ModelConfig` as a dict), ``model`` (the state dict) and, for training checkpoints,
+``optimizer``, ``scheduler``, ``epoch`` (epochs completed), ``best_metric``, ``rng`` and ``run_config``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Final
+
+import torch
+
+from vectornet.errors import CheckpointError
+
+CHECKPOINT_FORMAT: Final = "vectornet-checkpoint-v1"
+_REQUIRED_KEYS: Final = ("format", "model_config", "model")
+
+
+def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> Path:
+    """Write ``state`` to ``path`` through a temporary file and ``os.replace``, so a crash never leaves half a file.
+
+    Args:
+        path: destination file.
+        state: the checkpoint dict (tensors and plain types only); ``format`` is added.
+
+    Returns:
+        The destination path.
+    """
+    dest = Path(path)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.{os.getpid()}.tmp")
+    payload = {"format": CHECKPOINT_FORMAT, **state}
+    try:
+        with tmp.open("wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, dest)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return dest
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint with ``torch.load(weights_only=True)`` and check its structure.
+
+    Raises:
+        CheckpointError: when the file is missing, truncated or corrupted, holds anything but tensors
+            and plain types, or lacks the checkpoint keys; the message names the file.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"checkpoint {p}: file not found")
+    try:
+        state = torch.load(p, map_location="cpu", weights_only=True)
+    # torch.load surfaces a damaged file as any of several exception types (zip, unpickler, EOF, runtime).
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {p}: cannot be read (truncated or corrupted file?): {exc}") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {p}: expected a dict, found {type(state).__name__}")
+    missing = [k for k in _REQUIRED_KEYS if k not in state]
+    if missing:
+        raise CheckpointError(f"checkpoint {p}: missing key(s) {missing}")
+    if state["format"] != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"checkpoint {p}: unknown format {state['format']!r}, expected {CHECKPOINT_FORMAT!r}")
+    return state
+
+
+def check_model_config(path: str | Path, state: Mapping[str, Any], expected: Mapping[str, Any]) -> None:
+    """Raise :class:`CheckpointError` naming the differing fields when the checkpoint's model config differs."""
+    found = dict(state["model_config"])
+    diffs = sorted(k for k in set(found) | set(expected) if found.get(k) != expected.get(k))
+    if diffs:
+        detail = ", ".join(f"{k}: checkpoint {found.get(k)!r} vs run {expected.get(k)!r}" for k in diffs)
+        raise CheckpointError(f"checkpoint {path}: model config does not match ({detail})")
+
+
+def load_model_state(path: str | Path, model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor]) -> None:
+    """Load ``state_dict`` into ``model`` strictly, naming missing/unexpected keys and shape mismatches.
+
+    Raises:
+        CheckpointError: on any mismatch, with the file and the first offending keys.
+    """
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(own))
+    shapes = sorted(
+        f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in set(own) & set(state_dict)
+        if tuple(state_dict[k].shape) != tuple(own[k].shape)
+    )
+    problems = []
+    if missing:
+        problems.append(f"missing keys {_head(missing)}")
+    if unexpected:
+        problems.append(f"unexpected keys {_head(unexpected)}")
+    if shapes:
+        problems.append(f"shape mismatch {_head(shapes)}")
+    if problems:
+        raise CheckpointError(f"checkpoint {path}: does not match the model: {'; '.join(problems)}")
+    model.load_state_dict(dict(state_dict))
+
+
+def _head(items: list[str], n: int = 5) -> str:
+    more = f" (+{len(items) - n} more)" if len(items) > n else ""
+    return ", ".join(items[:n]) + more
+
+
+def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[Any, dict[str, Any]]:
+    """Rebuild the :class:`VectorNet` stored in a checkpoint, in eval mode on ``device``.
+
+    Returns:
+        The model and the checkpoint dict.
+
+    Raises:
+        CheckpointError: when the checkpoint is unreadable or does not match its own model config.
+    """
+    from vectornet.model.vectornet import ModelConfig, VectorNet
+
+    state = load_checkpoint(path)
+    try:
+        config = ModelConfig.from_dict(dict(state["model_config"]))
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {path}: invalid model config: {exc}") from None
+    model = VectorNet(config)
+    load_model_state(path, model, state["model"])
+    model.to(device).eval()
+    return model, state

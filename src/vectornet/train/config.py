@@ -1,0 +1,261 @@
+"""Run configuration: the ``data`` / ``model`` / ``train`` sections of a YAML file plus ``--set`` overrides.
+
+The shipped defaults live in ``vectornet/configs/default.yaml``; a user file only needs the keys it
+changes. Unknown sections or keys are an error naming the key, so a typo never silently trains with a
+default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any, Final, Literal
+
+import yaml
+
+from vectornet.vectorize.config import VectorizeConfig
+
+DeviceName = Literal["auto", "cpu", "cuda"]
+SECTIONS: Final = ("data", "model", "train")
+DEFAULT_CONFIG_RESOURCE: Final = "default.yaml"
+
+
+class ConfigError(ValueError):
+    """A configuration file or override that cannot be used (unknown key, wrong type, bad syntax)."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the training data comes from.
+
+    Attributes:
+        train: preprocessed cache directory of the training samples (``vectornet preprocess`` output).
+        val: preprocessed cache directory of the validation samples; None trains without validation.
+        synthetic_train: when ``train`` is None, generate this many synthetic scenes in memory instead.
+        synthetic_val: synthetic validation scenes generated in memory when ``val`` is None.
+        synthetic_seed: seed of the synthetic scenes (validation scenes use ``synthetic_seed + 1``).
+        targets: target selection of in-memory vectorization ("focal" or "all": every moving vehicle).
+        hz: sampling rate of the trajectories, used for the DE@ts metrics.
+    """
+
+    train: str | None = None
+    val: str | None = None
+    synthetic_train: int = 0
+    synthetic_val: int = 0
+    synthetic_seed: int = 0
+    targets: Literal["focal", "focal_and_scored", "all"] = "all"
+    hz: float = 10.0
+
+    def vectorize_config(self) -> VectorizeConfig:
+        """The vectorization used for in-memory (synthetic) scenes."""
+        return VectorizeConfig(targets=self.targets)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation and logging (defaults from the paper, §4.1: Adam, 1e-3, ×0.3 every 5 epochs, 25 epochs).
+
+    Attributes:
+        epochs: number of epochs.
+        batch_size: global batch size (split over the ranks of a distributed run).
+        eval_batch_size: batch size of validation and evaluation.
+        lr: initial learning rate.
+        lr_decay: multiplicative learning-rate decay.
+        lr_decay_every: epochs between decays.
+        weight_decay: Adam weight decay.
+        grad_clip: clip the gradient norm to this value; None disables clipping.
+        alpha: weight of the node-completion loss (paper eq. 5).
+        seed: seed of the model initialisation, the data order and the node-completion masks.
+        device: "auto" (CUDA when available), "cpu" or "cuda".
+        prefetch: gather the next batch in a background thread while the current one trains.
+        tensorboard: write TensorBoard logs when torch.utils.tensorboard is importable.
+        progress: show a tqdm progress bar.
+        max_minutes: stop after the epoch that exceeds this time budget; None trains all epochs.
+        num_threads: torch intra-op threads; None keeps torch's default.
+    """
+
+    epochs: int = 25
+    batch_size: int = 64
+    eval_batch_size: int = 256
+    lr: float = 1e-3
+    lr_decay: float = 0.3
+    lr_decay_every: int = 5
+    weight_decay: float = 0.0
+    grad_clip: float | None = None
+    alpha: float = 1.0
+    seed: int = 0
+    device: DeviceName = "auto"
+    prefetch: bool = True
+    tensorboard: bool = True
+    progress: bool = True
+    max_minutes: float | None = None
+    num_threads: int | None = None
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The whole resolved configuration of a run; ``model`` holds :class:`ModelConfig` fields."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: dict[str, Any] = field(default_factory=dict)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def model_config(self) -> Any:
+        """The :class:`vectornet.model.vectornet.ModelConfig` of this run."""
+        from vectornet.model.vectornet import ModelConfig
+
+        return ModelConfig.from_dict(dict(self.model))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain, YAML/JSON-serialisable dict with the three sections."""
+        return {
+            "data": dataclasses.asdict(self.data),
+            "model": dict(self.model),
+            "train": dataclasses.asdict(self.train),
+        }
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any], *, origin: str = "config") -> RunConfig:
+        """Build from a sectioned dict; unknown sections or keys raise :class:`ConfigError` naming them."""
+        unknown = set(d) - set(SECTIONS)
+        if unknown:
+            raise ConfigError(f"{origin}: unknown section(s) {sorted(unknown)}; expected {list(SECTIONS)}")
+        data = _build(DataConfig, d.get("data") or {}, f"{origin}: data")
+        train = _build(TrainConfig, d.get("train") or {}, f"{origin}: train")
+        model = _model_section(d.get("model") or {}, f"{origin}: model")
+        return RunConfig(data=data, model=model, train=train)
+
+    def with_overrides(self, overrides: Sequence[str]) -> RunConfig:
+        """Apply ``section.key=value`` overrides (values parsed as YAML scalars)."""
+        merged = self.to_dict()
+        for item in overrides:
+            section, key, value = parse_override(item)
+            merged[section][key] = value
+        return RunConfig.from_dict(merged, origin="--set")
+
+    def save(self, run_dir: Path) -> None:
+        """Write ``config.yaml`` and ``config.json`` into ``run_dir``."""
+        d = self.to_dict()
+        _atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(d, sort_keys=False))
+        _atomic_write_text(run_dir / "config.json", json.dumps(d, indent=2) + "\n")
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _model_section(model: Mapping[str, Any], origin: str) -> dict[str, Any]:
+    """Check the ``model`` keys against :class:`ModelConfig` and coerce their types."""
+    if not isinstance(model, Mapping):
+        raise ConfigError(f"{origin}: expected a mapping, got {type(model).__name__}")
+    from vectornet.model.vectornet import ModelConfig
+
+    hints = typing.get_type_hints(ModelConfig)
+    unknown = set(model) - {f.name for f in fields(ModelConfig)}
+    if unknown:
+        raise ConfigError(f"{origin}: unknown key(s) {sorted(unknown)}; known: {sorted(hints)}")
+    return {key: _coerce(value, hints[key], f"{origin}.{key}") for key, value in model.items()}
+
+
+def _build(cls: Any, values: Mapping[str, Any], origin: str) -> Any:
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{origin}: expected a mapping, got {type(values).__name__}")
+    hints = typing.get_type_hints(cls)
+    unknown = set(values) - {f.name for f in fields(cls)}
+    if unknown:
+        raise ConfigError(f"{origin}: unknown key(s) {sorted(unknown)}; known: {sorted(hints)}")
+    return cls(**{key: _coerce(value, hints[key], f"{origin}.{key}") for key, value in values.items()})
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Check ``value`` against a field's type; ints pass as floats, and "1e-3" (a YAML 1.1 string) as a float."""
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) is Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: expected one of {list(args)}, got {value!r}")
+        return value
+    if type(None) in args:
+        if value is None:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0] if len(inner) == 1 else typing.Union[tuple(inner)], where)  # noqa: UP007
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if hint is float and not isinstance(value, bool):
+        if isinstance(value, int | float):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                pass
+    if hint in (int, str) and isinstance(value, hint) and not isinstance(value, bool):
+        return value
+    raise ConfigError(f"{where}: expected {getattr(hint, '__name__', hint)}, got {value!r}")
+
+
+def parse_override(item: str) -> tuple[str, str, Any]:
+    """Split ``section.key=value`` and parse the value as a YAML scalar."""
+    head, sep, raw = item.partition("=")
+    section, dot, key = head.strip().partition(".")
+    if not sep or not dot or not key:
+        raise ConfigError(f"--set {item!r}: expected section.key=value (e.g. train.lr=0.0005)")
+    if section not in SECTIONS:
+        raise ConfigError(f"--set {item!r}: unknown section {section!r}; expected one of {list(SECTIONS)}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {item!r}: cannot parse the value: {exc}") from None
+    return section, key, value
+
+
+def default_config_dict() -> dict[str, Any]:
+    """The shipped ``default.yaml`` as a dict."""
+    text = resources.files("vectornet").joinpath("configs", DEFAULT_CONFIG_RESOURCE).read_text()
+    loaded = yaml.safe_load(text)
+    return dict(loaded) if loaded else {}
+
+
+def _merge(base: dict[str, Any], extra: Mapping[str, Any], origin: str) -> dict[str, Any]:
+    out = {k: dict(v or {}) for k, v in base.items()}
+    for section, values in extra.items():
+        if section not in SECTIONS:
+            raise ConfigError(f"{origin}: unknown section {section!r}; expected one of {list(SECTIONS)}")
+        if values is None:
+            continue
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"{origin}: section {section!r} must be a mapping")
+        out.setdefault(section, {}).update(values)
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> RunConfig:
+    """The shipped defaults, updated by the YAML file at ``path`` (if any), then by ``overrides``.
+
+    Raises:
+        ConfigError: on a missing or unparsable file or an unknown section or key (named in the message).
+    """
+    merged = default_config_dict()
+    origin = "default.yaml"
+    if path is not None:
+        p = Path(path)
+        try:
+            loaded = yaml.safe_load(p.read_text())
+        except OSError as exc:
+            raise ConfigError(f"{p}: cannot read the config file: {exc}") from None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{p}: not valid YAML: {exc}") from None
+        if loaded is not None and not isinstance(loaded, Mapping):
+            raise ConfigError(f"{p}: expected a mapping with sections {list(SECTIONS)}")
+        merged = _merge(merged, loaded or {}, str(p))
+        origin = str(p)
+    return RunConfig.from_dict(merged, origin=origin).with_overrides(overrides)

@@ -1,0 +1,131 @@
+"""Training data: a preprocessed cache or scenes vectorized in memory, the epoch order, and batch prefetching."""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from vectornet.data.sample import Batch, Sample
+from vectornet.data.source import ScenarioSource
+from vectornet.errors import ScenarioError
+from vectornet.train.config import DataConfig
+from vectornet.vectorize.config import VectorizeConfig
+
+I64 = npt.NDArray[np.int64]
+logger = logging.getLogger(__name__)
+
+
+def vectorize_source(
+    source: ScenarioSource, config: VectorizeConfig, keys: Sequence[str] | None = None
+) -> tuple[list[Sample], Counter[str]]:
+    """Vectorize the scenarios ``keys`` (default: all) of ``source`` in memory.
+
+    Unusable scenes are counted by reason, not raised.
+
+    Returns:
+        The samples and the skip counts per :class:`ScenarioError` reason.
+    """
+    from vectornet.vectorize.vectorize import vectorize_scenario
+
+    samples: list[Sample] = []
+    skipped: Counter[str] = Counter()
+    for item in source.load(source.keys() if keys is None else keys):
+        if isinstance(item, ScenarioError):
+            skipped[item.reason] += 1
+            continue
+        try:
+            samples.extend(vectorize_scenario(item, config))
+        except ScenarioError as exc:
+            skipped[exc.reason] += 1
+    return samples, skipped
+
+
+def synthetic_store(num_scenarios: int, seed: int, config: VectorizeConfig) -> Any:
+    """A :class:`SampleStore` of ``num_scenarios`` synthetic scenes generated and vectorized in memory."""
+    from vectornet.data.cache import SampleStore
+    from vectornet.data.synthetic import SyntheticSource
+
+    samples, skipped = vectorize_source(SyntheticSource(num_scenarios, seed=seed), config)
+    if skipped:
+        logger.info("synthetic scenes skipped: %s", dict(skipped))
+    if not samples:
+        raise ValueError(f"no usable samples in {num_scenarios} synthetic scenes (seed {seed}): {dict(skipped)}")
+    return SampleStore.from_samples(samples)
+
+
+def load_store(path: str | Path) -> Any:
+    """Every shard of the preprocessed cache at ``path``."""
+    from vectornet.data.cache import SampleStore
+
+    return SampleStore.load(Path(path))
+
+
+def build_stores(data: DataConfig) -> tuple[Any, Any | None]:
+    """The training and (optional) validation stores described by the ``data`` section."""
+    vcfg = data.vectorize_config()
+    if data.train is not None:
+        train = load_store(data.train)
+    elif data.synthetic_train > 0:
+        train = synthetic_store(data.synthetic_train, data.synthetic_seed, vcfg)
+    else:
+        raise ValueError("no training data: set data.train to a preprocessed cache or data.synthetic_train > 0")
+    if data.val is not None:
+        val = load_store(data.val)
+    elif data.synthetic_val > 0:
+        val = synthetic_store(data.synthetic_val, data.synthetic_seed + 1, vcfg)
+    else:
+        val = None
+    return train, val
+
+
+def _seed_int(*parts: int) -> int:
+    """A 63-bit seed derived from non-negative integer parts; distinct tuples give independent streams."""
+    return int(np.random.SeedSequence(list(parts)).generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+def epoch_permutation(num_samples: int, seed: int, epoch: int) -> I64:
+    """The epoch's sample order, a pure function of (seed, epoch) so a resumed run replays it exactly."""
+    return np.random.default_rng([seed, epoch]).permutation(num_samples).astype(np.int64)
+
+
+def step_seed(seed: int, epoch: int, step: int, rank: int) -> int:
+    """Seed of one step's node-completion mask generator."""
+    return _seed_int(seed, epoch, step, rank)
+
+
+def rank_steps(order: I64, batch_size: int, rank: int, world_size: int) -> list[I64]:
+    """The share of one rank in every global batch of ``order``: a disjoint, deterministic slice.
+
+    Global batch ``s`` is ``order[s * batch_size:(s + 1) * batch_size]``; rank ``r`` takes every
+    ``world_size``-th element from ``r``. A trailing batch too small to give each rank a sample is
+    dropped on every rank alike, so the ranks always run the same number of steps.
+    """
+    steps = []
+    for start in range(0, order.size, batch_size):
+        chunk = order[start : start + batch_size]
+        if chunk.size < world_size:
+            break
+        steps.append(chunk[rank::world_size])
+    return steps
+
+
+def prefetch_batches(store: Any, steps: Sequence[I64], *, enabled: bool = True) -> Iterator[Batch]:
+    """``store.batch(idx)`` for each step, the next one gathered in a background thread while this one trains."""
+    if not enabled:
+        for idx in steps:
+            yield store.batch(idx)
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vectornet-prefetch") as pool:
+        pending: Future[Batch] | None = pool.submit(store.batch, steps[0]) if steps else None
+        for i in range(len(steps)):
+            assert pending is not None
+            batch = pending.result()
+            pending = pool.submit(store.batch, steps[i + 1]) if i + 1 < len(steps) else None
+            yield batch

@@ -1,0 +1,189 @@
+"""Evaluation (ADE, DE@ts, minADE/minFDE/MR@6), the constant-velocity comparison, and Parquet predictions."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from vectornet.data.sample import Batch, to_map_frame
+
+HEADLINE_KEYS: Final = ("ADE", "DE@1s", "DE@2s", "DE@3s")
+MULTIMODAL_KEYS: Final = ("minADE@6", "minFDE@6", "MR@6")
+CONSTANT_VELOCITY: Final = "constant_velocity"
+
+
+def iter_batches(store: Any, batch_size: int, indices: npt.NDArray[np.int64] | None = None) -> Iterator[Batch]:
+    """Consecutive batches of ``store`` (all samples, or ``indices``) in order."""
+    idx = np.arange(len(store), dtype=np.int64) if indices is None else np.asarray(indices, dtype=np.int64)
+    for start in range(0, idx.size, batch_size):
+        yield store.batch(idx[start : start + batch_size])
+
+
+@torch.no_grad()
+def predict_batches(
+    model: torch.nn.Module,
+    store: Any,
+    *,
+    batch_size: int,
+    device: torch.device,
+    indices: npt.NDArray[np.int64] | None = None,
+) -> Iterator[tuple[Batch, Any]]:
+    """Run ``model`` in eval mode over the store; yields (CPU batch, CPU prediction) pairs."""
+    was_training = model.training
+    model.eval()
+    try:
+        for batch in iter_batches(store, batch_size, indices):
+            pred = model(batch.to(device))
+            yield batch, _prediction_to_cpu(pred)
+    finally:
+        model.train(was_training)
+
+
+def _prediction_to_cpu(pred: Any) -> Any:
+    import dataclasses
+
+    return dataclasses.replace(
+        pred, **{f.name: getattr(pred, f.name).cpu() for f in dataclasses.fields(pred)
+                 if isinstance(getattr(pred, f.name), torch.Tensor)}
+    )
+
+
+def mode_probabilities(mode_logits: torch.Tensor) -> torch.Tensor:
+    """Softmax of the mode logits ``[B, K]``."""
+    return torch.softmax(mode_logits.float(), dim=-1)
+
+
+def evaluate_model(
+    model: torch.nn.Module,
+    store: Any,
+    *,
+    batch_size: int = 256,
+    device: torch.device | str = "cpu",
+    hz: float = 10.0,
+    indices: npt.NDArray[np.int64] | None = None,
+) -> Any:
+    """Accumulate the model's metrics over the store (or ``indices`` of it).
+
+    Returns:
+        The filled :class:`vectornet.metrics.MetricAccumulator`.
+    """
+    from vectornet.metrics import MetricAccumulator
+
+    acc = MetricAccumulator(hz=hz)
+    for batch, pred in predict_batches(model, store, batch_size=batch_size, device=torch.device(device),
+                                       indices=indices):
+        acc.update(pred.trajectories, batch.future, batch.future_valid, mode_probabilities(pred.mode_logits),
+                   batch.scenario_ids, batch.track_ids)
+    return acc
+
+
+def evaluate_constant_velocity(
+    store: Any, *, batch_size: int = 1024, hz: float = 10.0, indices: npt.NDArray[np.int64] | None = None
+) -> Any:
+    """Accumulate the constant-velocity baseline's metrics over the same samples."""
+    from vectornet.baselines.constant_velocity import constant_velocity
+    from vectornet.metrics import MetricAccumulator
+
+    acc = MetricAccumulator(hz=hz)
+    for batch in iter_batches(store, batch_size, indices):
+        future = constant_velocity(batch.history, batch.history_valid, int(batch.future.shape[1]), hz=hz)
+        acc.update(future[:, None], batch.future, batch.future_valid, None, batch.scenario_ids, batch.track_ids)
+    return acc
+
+
+def headline_metrics(metrics: dict[str, float]) -> dict[str, float]:
+    """The reported subset: ADE, DE@1s/2s/3s, the @6 metrics where the model has 6 modes, and ``samples``."""
+    keys = [*HEADLINE_KEYS, *(k for k in MULTIMODAL_KEYS if k in metrics), "samples"]
+    return {k: float(metrics[k]) for k in keys}
+
+
+def write_metrics(out_dir: Path, metrics: dict[str, float], rows: Sequence[dict[str, Any]], *, name: str = "") -> None:
+    """Write ``metrics{name}.json`` and the per-sample ``per_scenario{name}.csv`` into ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    suffix = f"_{name}" if name else ""
+    (out_dir / f"metrics{suffix}.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    with (out_dir / f"per_scenario{suffix}.csv").open("w", newline="") as f:
+        columns = list(rows[0]) if rows else ["scenario_id", "track_id"]
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def format_table(results: dict[str, dict[str, float]]) -> str:
+    """A markdown table, one row per method, one column per metric (metres; MR as a fraction)."""
+    keys = [k for k in (*HEADLINE_KEYS, *MULTIMODAL_KEYS) if any(k in m for m in results.values())]
+    lines = [
+        "| method | " + " | ".join(keys) + " | samples |",
+        "|---|" + "---:|" * (len(keys) + 1),
+    ]
+    for method, m in results.items():
+        cells = [f"{m[k]:.3f}" if k in m and math.isfinite(m[k]) else "-" for k in keys]
+        lines.append(f"| {method} | " + " | ".join(cells) + f" | {int(m.get('samples', 0))} |")
+    return "\n".join(lines)
+
+
+PREDICTION_SCHEMA: Final = pa.schema([
+    ("scenario_id", pa.string()),
+    ("track_id", pa.string()),
+    ("mode", pa.int16()),
+    ("probability", pa.float32()),
+    ("step", pa.int16()),
+    ("x", pa.float64()),
+    ("y", pa.float64()),
+    ("scale", pa.float32()),
+])
+
+
+def prediction_table(batch: Batch, pred: Any) -> pa.Table:
+    """One row per (target, mode, future step), positions in the map frame."""
+    traj = pred.trajectories.double().numpy()  # [B, K, T, 2]
+    b, k, t, _ = traj.shape
+    origin = batch.origin.numpy()[:, None, None, :]
+    heading = batch.heading.numpy()[:, None, None]
+    xy = to_map_frame(traj, origin, heading)
+    probs = mode_probabilities(pred.mode_logits).numpy()
+    scale = np.exp(pred.log_scale.float().numpy())
+    per_target = k * t
+    return pa.table(
+        {
+            "scenario_id": np.repeat(np.asarray(batch.scenario_ids, dtype=object), per_target),
+            "track_id": np.repeat(np.asarray(batch.track_ids, dtype=object), per_target),
+            "mode": np.tile(np.repeat(np.arange(k, dtype=np.int16), t), b),
+            "probability": np.repeat(probs.astype(np.float32).reshape(-1), t),
+            "step": np.tile(np.arange(t, dtype=np.int16), b * k),
+            "x": xy[..., 0].reshape(-1),
+            "y": xy[..., 1].reshape(-1),
+            "scale": scale.astype(np.float32).reshape(-1),
+        },
+        schema=PREDICTION_SCHEMA,
+    )
+
+
+def write_predictions(
+    model: torch.nn.Module, store: Any, path: Path, *, batch_size: int = 256, device: torch.device | str = "cpu"
+) -> int:
+    """Predict every sample and write the map-frame trajectories as Parquet (atomically).
+
+    Returns:
+        The number of rows written.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    rows = 0
+    with pq.ParquetWriter(tmp, PREDICTION_SCHEMA) as writer:
+        for batch, pred in predict_batches(model, store, batch_size=batch_size, device=torch.device(device)):
+            table = prediction_table(batch, pred)
+            writer.write_table(table)
+            rows += table.num_rows
+    tmp.replace(path)
+    return rows

@@ -1,0 +1,290 @@
+"""The training loop: Adam with step decay, node completion, checkpoints, resume, CSV/TensorBoard logs, DDP.
+
+Everything random is derived from the seed: the model initialisation from ``torch.manual_seed(seed)``,
+the epoch's sample order from ``(seed, epoch)`` and each step's node-completion mask from
+``(seed, epoch, step, rank)``. A run resumed from ``last.pt`` therefore replays exactly the batches and
+masks of an uninterrupted one and ends with identical weights.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import torch
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from vectornet.train.checkpoint import check_model_config, load_checkpoint, load_model_state, save_checkpoint
+from vectornet.train.config import RunConfig
+from vectornet.train.data import epoch_permutation, prefetch_batches, rank_steps, step_seed
+from vectornet.train.distributed import (
+    DistContext,
+    all_reduce_sum,
+    barrier,
+    init_distributed,
+    resolve_device,
+    shutdown_distributed,
+)
+from vectornet.train.evaluate import HEADLINE_KEYS, MULTIMODAL_KEYS, evaluate_model
+
+LAST: Final = "last.pt"
+BEST: Final = "best.pt"
+METRICS_CSV: Final = "metrics.csv"
+SELECTION_METRIC: Final = "DE@3s"
+_POSTFIX_EVERY: Final = 10
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainResult:
+    """What a finished (or time-budgeted) run produced."""
+
+    run_dir: Path
+    model: torch.nn.Module
+    epochs_completed: int
+    best_metric: float | None
+    history: list[dict[str, float]] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+class _Logs:
+    """metrics.csv and TensorBoard, written by rank 0 only."""
+
+    def __init__(self, run_dir: Path, *, tensorboard: bool, resume_epoch: int) -> None:
+        self.path = run_dir / METRICS_CSV
+        # A resumed run drops rows of epochs after its checkpoint, so the file matches an uninterrupted run.
+        self.rows: list[dict[str, str]] = []
+        if resume_epoch > 0 and self.path.is_file():
+            with self.path.open(newline="") as f:
+                self.rows = [r for r in csv.DictReader(f) if int(r["epoch"]) <= resume_epoch]
+        self.writer: Any = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                warnings.warn("tensorboard is not installed: skipping TensorBoard logs", stacklevel=2)
+            else:
+                self.writer = SummaryWriter(log_dir=str(run_dir / "tensorboard"))
+
+    def step(self, tag: str, value: float, global_step: int) -> None:
+        if self.writer is not None:
+            self.writer.add_scalar(tag, value, global_step)
+
+    def epoch(self, row: dict[str, float]) -> None:
+        self.rows.append({k: _fmt(v) for k, v in row.items()})
+        columns = list(dict.fromkeys(k for r in self.rows for k in r))
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with tmp.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(self.rows)
+        tmp.replace(self.path)
+        if self.writer is not None:
+            for key, value in row.items():
+                if key != "epoch":
+                    self.writer.add_scalar(f"epoch/{key}", value, int(row["epoch"]))
+            self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def _fmt(value: float) -> str:
+    return str(int(value)) if float(value).is_integer() and abs(value) < 1e15 else repr(float(value))
+
+
+def _rng_state() -> dict[str, Any]:
+    state: dict[str, Any] = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _reduce_metrics(metrics: dict[str, float], keys: list[str], ctx: DistContext) -> dict[str, float]:
+    """Sample-weighted mean of each rank's metrics; exact because every metric is a mean over samples."""
+    n = float(metrics.get("samples", 0.0))
+    values = [float(metrics[k]) * n if n > 0 else 0.0 for k in keys]
+    total = all_reduce_sum(torch.tensor([*values, n], dtype=torch.float64), ctx)
+    count = float(total[-1])
+    out = {k: float(total[i]) / count if count > 0 else math.nan for i, k in enumerate(keys)}
+    out["samples"] = count
+    return out
+
+
+def validate(
+    model: torch.nn.Module, store: Any, config: RunConfig, device: torch.device, ctx: DistContext
+) -> dict[str, float]:
+    """Validation metrics over all ranks (each rank evaluates a disjoint slice)."""
+    indices = np.arange(len(store), dtype=np.int64)[ctx.rank :: ctx.world_size]
+    acc = evaluate_model(model, store, batch_size=config.train.eval_batch_size, device=device,
+                         hz=config.data.hz, indices=indices)
+    metrics = acc.compute() if indices.size else {}
+    keys = [*HEADLINE_KEYS, *(MULTIMODAL_KEYS if int(config.model_config().modes) >= 6 else ())]
+    return _reduce_metrics(metrics, keys, ctx)
+
+
+def train(
+    config: RunConfig,
+    run_dir: str | Path,
+    *,
+    train_store: Any | None = None,
+    val_store: Any | None = None,
+    resume: bool = False,
+) -> TrainResult:
+    """Train a VectorNet; the single entry point for CPU, one GPU, and torchrun-launched DDP runs.
+
+    Args:
+        config: the resolved run configuration (saved as ``config.yaml``/``config.json`` in ``run_dir``).
+        run_dir: output folder: ``last.pt`` every epoch, ``best.pt`` (lowest validation DE@3s),
+            ``metrics.csv`` and ``tensorboard/``.
+        train_store: training samples; None builds them from ``config.data``.
+        val_store: validation samples; None builds them from ``config.data`` (or trains without).
+        resume: continue from ``run_dir/last.pt``.
+
+    Returns:
+        The trained (unwrapped) model and the run's history.
+
+    Raises:
+        CheckpointError: when resuming from a missing, corrupted or mismatched checkpoint.
+    """
+    from vectornet.losses import vectornet_loss
+    from vectornet.model.vectornet import VectorNet
+
+    out = Path(run_dir)
+    tc = config.train
+    ctx = init_distributed(tc.device)
+    try:
+        if train_store is None:
+            from vectornet.train.data import build_stores
+
+            train_store, built_val = build_stores(config.data)
+            val_store = val_store if val_store is not None else built_val
+        device = resolve_device(tc.device, ctx)
+        if tc.num_threads is not None:
+            torch.set_num_threads(tc.num_threads)
+        model_config = config.model_config()
+        torch.manual_seed(tc.seed)
+        model = VectorNet(model_config).to(device)
+        optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=tc.lr_decay_every, gamma=tc.lr_decay)
+        start_epoch, best = 0, math.inf
+        if resume:
+            last = out / LAST
+            state = load_checkpoint(last)
+            check_model_config(last, state, model_config.to_dict())
+            load_model_state(last, model, state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            start_epoch, best = int(state["epoch"]), float(state["best_metric"])
+            _set_rng_state(state["rng"])
+            logger.info("resuming %s at epoch %d", last, start_epoch)
+        if ctx.is_main:
+            out.mkdir(parents=True, exist_ok=True)
+            config.save(out)
+        ddp: torch.nn.Module = model
+        if ctx.enabled:
+            # Node completion leaves its head unused on a step whose mask is empty.
+            ddp = DistributedDataParallel(model, device_ids=[device] if device.type == "cuda" else None,
+                                          find_unused_parameters=model_config.node_completion)
+        logs = _Logs(out, tensorboard=tc.tensorboard, resume_epoch=start_epoch) if ctx.is_main else None
+        history: list[dict[str, float]] = []
+        started = time.perf_counter()
+        try:
+            for epoch in range(start_epoch, tc.epochs):
+                epoch_start = time.perf_counter()
+                lr = float(optimizer.param_groups[0]["lr"])
+                order = epoch_permutation(len(train_store), tc.seed, epoch)
+                steps = rank_steps(order, tc.batch_size, ctx.rank, ctx.world_size)
+                sums = torch.zeros(3, dtype=torch.float64, device=device)
+                model.train()
+                bar = tqdm(total=len(steps), desc=f"epoch {epoch + 1}/{tc.epochs}", leave=False, dynamic_ncols=True,
+                           disable=not (tc.progress and ctx.is_main))
+                for step, batch in enumerate(prefetch_batches(train_store, steps, enabled=tc.prefetch)):
+                    mask = None
+                    if model_config.node_completion:
+                        gen = torch.Generator().manual_seed(step_seed(tc.seed, epoch, step, ctx.rank))
+                        mask = model.sample_node_mask(batch, gen).to(device)
+                    batch = batch.to(device)
+                    loss = vectornet_loss(ddp(batch, mask), batch, alpha=tc.alpha)
+                    optimizer.zero_grad(set_to_none=True)
+                    torch.autograd.backward(loss.total)
+                    if tc.grad_clip is not None:
+                        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+                    optimizer.step()
+                    sums += torch.stack([loss.total.detach(), loss.traj.detach(), loss.node.detach()]).double()
+                    bar.update(1)
+                    if (step + 1) % _POSTFIX_EVERY == 0 or step + 1 == len(steps):
+                        mean = (sums / (step + 1)).tolist()
+                        bar.set_postfix(loss=f"{mean[0]:.3f}", traj=f"{mean[1]:.3f}", node=f"{mean[2]:.3f}")
+                        if logs is not None:
+                            logs.step("train/loss", mean[0], epoch * len(steps) + step)
+                bar.close()
+                scheduler.step()
+                counts = all_reduce_sum(torch.cat([sums.cpu(), torch.tensor([float(len(steps))])]), ctx)
+                n_steps = max(float(counts[-1]), 1.0)
+                row: dict[str, float] = {
+                    "epoch": float(epoch + 1),
+                    "lr": lr,
+                    "train_loss": float(counts[0]) / n_steps,
+                    "train_traj": float(counts[1]) / n_steps,
+                    "train_node": float(counts[2]) / n_steps,
+                }
+                improved = False
+                if val_store is not None:
+                    val = validate(model, val_store, config, device, ctx)
+                    row.update({f"val_{k}": v for k, v in val.items()})
+                    if val[SELECTION_METRIC] < best:
+                        best, improved = val[SELECTION_METRIC], True
+                row["seconds"] = time.perf_counter() - epoch_start
+                history.append(row)
+                if ctx.is_main and logs is not None:
+                    state = {
+                        "model_config": model_config.to_dict(),
+                        "model": model.state_dict(),
+                        "optimizer": optimizer.state_dict(),
+                        "scheduler": scheduler.state_dict(),
+                        "epoch": epoch + 1,
+                        "best_metric": best,
+                        "rng": _rng_state(),
+                        "run_config": config.to_dict(),
+                        "metrics": {k: float(v) for k, v in row.items()},
+                    }
+                    save_checkpoint(out / LAST, state)
+                    if improved:
+                        save_checkpoint(out / BEST, state)
+                    logs.epoch(row)
+                    logger.info("epoch %d/%d: %s", epoch + 1, tc.epochs,
+                                ", ".join(f"{k}={v:.4g}" for k, v in row.items() if k != "epoch"))
+                barrier(ctx)
+                if tc.max_minutes is not None and _budget_spent(started, row["seconds"], tc.max_minutes, ctx):
+                    logger.info("time budget of %.1f min spent after epoch %d", tc.max_minutes, epoch + 1)
+                    break
+        finally:
+            if logs is not None:
+                logs.close()
+        done = history[-1]["epoch"] if history else float(start_epoch)
+        return TrainResult(out, model, int(done), best if math.isfinite(best) else None, history,
+                           time.perf_counter() - started)
+    finally:
+        shutdown_distributed(ctx)
+
+
+def _budget_spent(started: float, epoch_seconds: float, minutes: float, ctx: DistContext) -> bool:
+    """Whether another epoch as long as the last would overrun the budget on any rank (agreed by all ranks)."""
+    spent = float(time.perf_counter() - started + epoch_seconds > minutes * 60.0)
+    return float(all_reduce_sum(torch.tensor([spent], dtype=torch.float64), ctx)[0]) > 0

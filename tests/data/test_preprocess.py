@@ -1,0 +1,223 @@
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from vectornet.data import preprocess as pp
+from vectornet.data import readers
+from vectornet.data.cache import SampleStore
+from vectornet.data.scenario import MapPolylines, Scenario, Tracks
+from vectornet.data.tables import write_tables
+from vectornet.errors import ScenarioError
+from vectornet.vectorize.config import VectorizeConfig
+
+STEPS = np.arange(50)
+CFG = VectorizeConfig()
+
+
+def _scene(sid: str, *, role: int = 2, keep: np.ndarray = STEPS, nan: bool = False, lines: bool = True) -> Scenario:
+    xy = np.stack([STEPS * 1.0, np.sin(STEPS * 0.1) + len(sid)], 1)
+    if nan:
+        xy[3, 1] = np.nan
+    tracks = Tracks.from_arrays(["t", "o"], [0, 0], [role, 0], [keep, STEPS], [xy[keep], xy + 3])
+    lane = MapPolylines.from_arrays([0], [0], [xy[:5]]) if lines else MapPolylines.empty()
+    return Scenario(sid, tracks, lane)
+
+
+BAD: dict[str, tuple[str, dict[str, Any]]] = {
+    "b-no-target": ("no_target", {"role": 0}),
+    "c-nan": ("non_finite_coordinates", {"nan": True}),
+    "d-short": ("short_history", {"keep": STEPS[19:]}),
+    "e-no-map": ("empty_map", {"lines": False}),
+}
+
+
+@pytest.fixture(scope="module")
+def good_tables(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("good")
+    write_tables([_scene(f"g{k:02d}") for k in range(10)], out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def mixed_tables(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("mixed")
+    write_tables([_scene("a-good")] + [_scene(k, **kw) for k, (_, kw) in BAD.items()], out)
+    return out
+
+
+def _run(src: Path, out: Path, **kw: Any) -> dict[str, Any]:
+    return pp.preprocess("tables", src, out, config=kw.pop("config", CFG), progress=False, chunk_size=3, **kw)
+
+
+def test_bad_scenarios_are_skipped_and_reported(mixed_tables: Path, tmp_path: Path) -> None:
+    m = _run(mixed_tables, tmp_path)
+    assert m["scenarios"] == 5 and m["samples"] == 1 and m["complete"]
+    assert m["skipped"] == {reason: 1 for reason, _ in BAD.values()}
+    by_key = {e["key"]: e for e in m["skipped_examples"]}
+    for key, (reason, _) in BAD.items():
+        assert by_key[key]["reason"] == reason and key in by_key[key]["message"]
+    assert json.loads((tmp_path / "manifest.json").read_text()) == m
+    assert m["config"] == CFG.to_dict() and m["format"] == "tables" and m["input"] == str(mixed_tables)
+    assert SampleStore.load(tmp_path).scenario_ids.tolist() == ["a-good"]
+
+
+def test_strict_stops_at_the_first_bad_scenario(mixed_tables: Path, tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError) as e:
+        _run(mixed_tables, tmp_path / "a", strict=True)
+    assert e.value.reason == "no_target" and e.value.scenario_id == "b-no-target"
+    assert str(mixed_tables) in str(e.value)
+
+    parser = argparse.ArgumentParser()
+    pp.add_preprocess_arguments(parser)
+    argv = ["--format", "tables", "--input", str(mixed_tables), "--output", str(tmp_path / "b")]
+    args = parser.parse_args([*argv, "--strict", "--no-progress"])
+    assert pp.run_preprocess_from_args(args) == 1
+    args.strict = False
+    assert pp.run_preprocess_from_args(args) == 0
+
+
+def test_unreadable_file_is_reported(good_tables: Path, tmp_path: Path) -> None:
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "tracks.parquet").write_bytes((good_tables / "tracks.parquet").read_bytes())
+    (broken / "map.parquet").write_bytes(b"PAR1 this is not parquet")
+    m = _run(broken, tmp_path / "out")
+    assert m["scenarios"] == 10 and m["samples"] == 0
+    assert m["skipped"] == {"unreadable": 10}
+
+
+class _Flaky:
+    """A source whose reader raises (instead of yielding an error) for one key."""
+
+    def __init__(self, inner: Any, bad: str) -> None:
+        self.inner, self.bad = inner, bad
+
+    def keys(self) -> list[str]:
+        return list(self.inner.keys())
+
+    def load(self, keys: Sequence[str]) -> Iterator[Scenario | ScenarioError]:
+        for k in keys:
+            if k == self.bad:
+                raise RuntimeError("disk on fire")
+            yield from self.inner.load([k])
+
+
+def test_a_raising_reader_never_crashes_the_run(
+    good_tables: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = readers.open_source
+    monkeypatch.setattr(readers, "open_source", lambda fmt, path, **kw: _Flaky(real(fmt, path, **kw), "g04"))
+    m = _run(good_tables, tmp_path)
+    assert m["samples"] == 9 and m["skipped"] == {"unreadable": 1}
+    assert "disk on fire" in m["skipped_examples"][0]["message"]
+
+
+def test_resume_skips_finished_chunks(good_tables: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    first = _run(good_tables, tmp_path)
+    assert first["chunks_total"] == 4
+    reference = SampleStore.load(tmp_path)
+    (tmp_path / "part-000002.npz").unlink()  # as if the run had been killed while writing chunk 2
+    done: list[int] = []
+    real = pp._process
+
+    def counting(task: Any) -> dict[str, Any]:
+        done.append(task.chunk)
+        return real(task)
+
+    monkeypatch.setattr(pp, "_process", counting)
+    again = _run(good_tables, tmp_path)
+    assert done == [2]
+    assert again["samples"] == first["samples"] and again["complete"]
+    assert SampleStore.load(tmp_path).track_ids.tolist() == reference.track_ids.tolist()
+    _run(good_tables, tmp_path)
+    assert done == [2]
+
+
+def test_other_config_is_refused_unless_overwrite(good_tables: Path, tmp_path: Path) -> None:
+    first = _run(good_tables, tmp_path)
+    other = VectorizeConfig(map_radius_m=10.0)
+    with pytest.raises(pp.CacheConfigError) as e:
+        _run(good_tables, tmp_path, config=other)
+    new_hash = pp.config_hash("tables", other, 3, {})
+    assert first["config_hash"] in str(e.value) and new_hash in str(e.value)
+    m = _run(good_tables, tmp_path, config=other, overwrite=True)
+    assert m["config_hash"] == new_hash and m["complete"]
+
+
+def test_shards_are_disjoint_and_cover_everything(good_tables: Path, tmp_path: Path) -> None:
+    _run(good_tables, tmp_path / "full")
+    full = SampleStore.load(tmp_path / "full").scenario_ids.tolist()
+    parts = []
+    for i in range(3):
+        m = _run(good_tables, tmp_path / f"s{i}", shard=(i, 3))
+        assert not m["complete"]
+        parts.append(SampleStore.load(tmp_path / f"s{i}").scenario_ids.tolist())
+        shared = _run(good_tables, tmp_path / "shared", shard=(i, 3))
+    assert sum(len(p) for p in parts) == len(full) == len(set().union(*parts))
+    assert shared["complete"] and shared["chunks_done"] == 4
+    assert SampleStore.load(tmp_path / "shared").scenario_ids.tolist() == full
+
+
+def test_two_workers_give_the_same_samples(good_tables: Path, tmp_path: Path) -> None:
+    _run(good_tables, tmp_path / "one")
+    _run(good_tables, tmp_path / "two", workers=2)
+    a, b = SampleStore.load(tmp_path / "one"), SampleStore.load(tmp_path / "two")
+    assert len(a) == len(b) == 10
+    idx = np.arange(10)
+    ba, bb = a.batch(idx), b.batch(idx)
+    assert ba.track_ids == bb.track_ids and ba.scenario_ids == bb.scenario_ids
+    assert (ba.vectors == bb.vectors).all() and (ba.future == bb.future).all()
+
+
+def test_cli_options_build_the_config(tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    pp.add_preprocess_arguments(parser)
+    args = parser.parse_args(
+        [
+            "--format",
+            "argoverse1",
+            "--input",
+            "x",
+            "--output",
+            str(tmp_path),
+            "--targets",
+            "all",
+            "--target-types",
+            "vehicle, bus",
+            "--map-radius",
+            "30",
+            "--resample",
+            "1.0",
+            "--max-vectors",
+            "9",
+            "--history-steps",
+            "10",
+            "--no-agents",
+            "--partial-future",
+            "--shard",
+            "1/2",
+            "--workers",
+            "3",
+        ]
+    )
+    cfg = pp.config_from_args(args)
+    assert cfg == VectorizeConfig(
+        targets="all",
+        target_object_types=("vehicle", "bus"),
+        map_radius_m=30.0,
+        map_resample_m=1.0,
+        max_vectors_per_polyline=9,
+        history_steps=10,
+        include_agents=False,
+        require_full_future=False,
+    )
+    assert args.shard == (1, 2) and args.workers == 3
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--format", "tables", "--input", "x", "--output", "y", "--shard", "2/2"])

@@ -1,0 +1,60 @@
+"""The ablation grid has the paper's cells (Tables 2 and 3), each trained with the same schedule."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vectornet.experiments.ablations import (
+    TABLE2_CELLS,
+    TABLE3_CELLS,
+    AblationCell,
+    ablation_grid,
+    find_cell,
+    run_ablations,
+)
+from vectornet.experiments.paper import TABLE2, TABLE3
+from vectornet.experiments.schedule import Schedule, training_subset
+
+
+def test_table2_cells_match_the_paper() -> None:
+    assert [(c.context, c.node_completion) for c in TABLE2_CELLS] == list(TABLE2)
+    # The context rows keep the paper's default architecture.
+    assert {(c.subgraph_layers, c.hidden, c.global_layers, c.global_width) for c in TABLE2_CELLS} == {(3, 64, 1, 64)}
+
+
+def test_table3_cells_match_the_paper() -> None:
+    assert [(c.subgraph_layers, c.hidden, c.global_layers, c.global_width) for c in TABLE3_CELLS] == list(TABLE3)
+    assert all(c.context == "map+agents" and c.node_completion for c in TABLE3_CELLS)
+
+
+def test_grid_is_distinct_and_shares_the_default_cell() -> None:
+    grid = ablation_grid()
+    assert len(grid) == 9
+    assert len({c.key for c in grid}) == 9
+    assert AblationCell("map+agents", True) in TABLE3_CELLS and AblationCell("map+agents", True) in TABLE2_CELLS
+    assert grid[:5] == list(TABLE2_CELLS)
+
+
+def test_training_subset_is_seeded(tiny_store: Any) -> None:
+    a = training_subset(tiny_store, 5, seed=3)
+    b = training_subset(tiny_store, 5, seed=3)
+    assert len(a) == 5 and list(a.track_ids) == list(b.track_ids)
+    assert training_subset(tiny_store, None, seed=3) is tiny_store
+
+
+def test_run_ablations_trains_each_cell_on_the_same_samples(tiny_store: Any, tmp_path: Path) -> None:
+    cells = [AblationCell("none", False, subgraph_layers=1, hidden=16, global_width=16), AblationCell("map", True,
+             subgraph_layers=1, hidden=16, global_width=16)]
+    schedule = Schedule(epochs=1, batch_size=16, max_train_samples=12, device="cpu")
+    val = tiny_store.subset(np.arange(6))
+    out = run_ablations(tiny_store, val, schedule, tmp_path, cells=cells)
+    assert [r["key"] for r in out["cells"]] == [c.key for c in cells]
+    assert {r["train_samples"] for r in out["cells"]} == {12}
+    for cell in cells:
+        metrics = find_cell(out, cell)
+        assert metrics is not None and metrics["samples"] == 6 and np.isfinite(metrics["DE@3s"])
+        assert (tmp_path / cell.key / "metrics.csv").is_file()
+    assert find_cell(out, AblationCell()) is None

@@ -1,0 +1,80 @@
+"""`vectornet experiment report` runs end to end on a tiny synthetic config and writes the document."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from vectornet.experiments.cli import main
+from vectornet.experiments.report import findings, render_report
+
+TINY = ["--datasets", "synthetic", "--synthetic-scenes", "1", "1", "--epochs", "1", "--batch-size", "8",
+        "--max-train-samples", "8", "--convnet-max-train-samples", "4", "--max-val-samples", "4", "--device", "cpu"]
+
+
+@pytest.fixture(scope="module")
+def report_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("report")
+    code = main(["report", *TINY, "--work-dir", str(root / "work"), "--results-dir", str(root / "results"),
+                 "--output", str(root / "results.md")])
+    assert code == 0
+    return root
+
+
+def test_report_files(report_dir: Path) -> None:
+    results = report_dir / "results"
+    for name in ("synthetic/baselines.json", "synthetic/ablations.json", "flops.json", "curves_synthetic.png"):
+        assert (results / name).is_file(), name
+    baselines = json.loads((results / "synthetic/baselines.json").read_text())
+    assert set(baselines["methods"]) >= {"Constant Velocity (last step)", "Constant Velocity (mean over the last 1 s)",
+                                         "Nearest Neighbor K=1", "Nearest Neighbor K=6", "LSTM ED", "R18-k3-c1-r100"}
+    assert "minADE@6" in baselines["methods"]["Nearest Neighbor K=6"]
+    prov = baselines["provenance"]
+    assert prov["command"].startswith("vectornet experiment report") and prov["schedule"]["epochs"] == 1
+    assert prov["val_samples"] == 4 and "cores" in prov["hardware"]
+    ablations = json.loads((results / "synthetic/ablations.json").read_text())
+    assert len(ablations["cells"]) == 9 and {c["train_samples"] for c in ablations["cells"]} == {8}
+
+
+def test_report_document(report_dir: Path) -> None:
+    text = (report_dir / "results.md").read_text()
+    for heading in ("## Findings", "## Table 5", "## Table 1", "## Table 2", "## Table 3", "## Table 4",
+                    "## Training curves"):
+        assert heading in text
+    assert "ours / paper" in text and "/ 3.67" in text and "0.041" in text
+    assert "1 epochs" in text and "8 training samples" in text
+    assert "curves_synthetic.png" in text
+
+
+def test_render_only_is_reproducible(report_dir: Path) -> None:
+    before = (report_dir / "results.md").read_text()
+    code = main(["report", *TINY, "--render-only", "--work-dir", str(report_dir / "work"), "--results-dir",
+                 str(report_dir / "results"), "--output", str(report_dir / "again.md")])
+    assert code == 0
+    again = (report_dir / "again.md").read_text()
+    assert again.replace("again.md", "results.md").split("\n", 3)[3] == before.split("\n", 3)[3]
+
+
+def test_findings_follow_the_numbers() -> None:
+    def m(de1: float, de3: float) -> dict[str, float]:
+        return {"DE@1s": de1, "DE@3s": de3}
+
+    cells = [("none_nc0", m(2.0, 6.0)), ("map_nc0", m(1.0, 4.0)), ("map+agents_nc0", m(1.0, 3.9)),
+             ("map_nc1", m(1.0, 3.8)), ("map+agents_nc1", m(1.0, 3.7))]
+    results = {"argoverse1": {"ablations": {"cells": [{"key": f"{k}_s3x64_g1x64", "metrics": v} for k, v in cells]},
+                              "baselines": {"convnet": [{"name": "R18-k3-c1-r100", "metrics": m(1.5, 5.0),
+                                                         "gflops": 0.6}]}}}
+    flops = {"vectornet": {"gflops_per_target": 0.02}}
+    text = findings(results, flops, "argoverse1")
+    assert len(text) == 4 and all("**confirmed**" in t for t in text)
+    worse = {"argoverse1": {"ablations": {"cells": [{"key": f"{k}_s3x64_g1x64", "metrics": m(1.0, 4.0)}
+                                                    for k, _ in cells]}, "baselines": {}}}
+    text = findings(worse, flops, "argoverse1")
+    assert "**not confirmed**" in text[0] and "**not measured**" in text[3]
+
+
+def test_render_with_no_results(tmp_path: Path) -> None:
+    text = render_report(tmp_path / "none", tmp_path / "doc.md", ["argoverse1"], command="x")
+    assert text.startswith("# Reproducing")

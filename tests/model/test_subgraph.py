@@ -1,0 +1,108 @@
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from vectornet.data.sample import Batch
+from vectornet.model.subgraph import PolylineSubgraph, max_pool
+from vectornet.vectorize.features import NUM_FEATURES
+
+
+def reference_subgraph(model: PolylineSubgraph, vectors: torch.Tensor, vector_polyline: torch.Tensor) -> torch.Tensor:
+    """The paper's equations, literally: concatenation per node, max-pool per polyline via a Python loop."""
+    h = vectors
+    for layer in model.layers:
+        enc = torch.relu(layer.norm(layer.linear(h)))
+        pooled = torch.stack([enc[vector_polyline == p].max(0).values for p in range(int(vector_polyline.max()) + 1)])
+        h = torch.cat([enc, pooled[vector_polyline]], dim=1)
+    final = torch.stack([h[vector_polyline == p].max(0).values for p in range(int(vector_polyline.max()) + 1)])
+    half = model.hidden
+    torch.testing.assert_close(final[:, :half], final[:, half:])  # the pooled [g; g] identity
+    return final[:, :half]
+
+
+def test_shapes_and_matches_literal_equations(make_batch: Callable[..., Batch]) -> None:
+    torch.manual_seed(0)
+    batch = make_batch(0)
+    model = PolylineSubgraph(NUM_FEATURES, hidden=16, num_layers=3)
+    out = model(batch.vectors, batch.vector_polyline, batch.num_polylines)
+    assert out.shape == (batch.num_polylines, 16)
+    torch.testing.assert_close(out, reference_subgraph(model, batch.vectors, batch.vector_polyline))
+
+
+def test_max_pool_ignores_other_polylines_and_padding() -> None:
+    features = torch.tensor([[1.0, -5.0], [3.0, -7.0], [-2.0, -1.0]])
+    pooled = max_pool(features, torch.tensor([0, 0, 1]), 3)
+    torch.testing.assert_close(pooled, torch.tensor([[3.0, -5.0], [-2.0, -1.0], [0.0, 0.0]]))
+
+
+@pytest.mark.parametrize("extreme", [1e6, -1e6])
+def test_extreme_vector_does_not_leak_into_other_polylines(make_batch: Callable[..., Batch], extreme: float) -> None:
+    torch.manual_seed(0)
+    batch = make_batch(1)
+    model = PolylineSubgraph(NUM_FEATURES, hidden=16)
+    base = model(batch.vectors, batch.vector_polyline, batch.num_polylines)
+    vectors = batch.vectors.clone()
+    poly = 2
+    vectors[batch.vector_polyline == poly] = extreme
+    changed = model(vectors, batch.vector_polyline, batch.num_polylines)
+    others = torch.arange(batch.num_polylines) != poly
+    torch.testing.assert_close(changed[others], base[others], rtol=0, atol=1e-6)
+    assert not torch.allclose(changed[poly], base[poly])
+
+
+def test_polyline_feature_independent_of_other_polylines_lengths(make_batch: Callable[..., Batch]) -> None:
+    torch.manual_seed(0)
+    batch = make_batch(2)
+    model = PolylineSubgraph(NUM_FEATURES, hidden=16)
+    base = model(batch.vectors, batch.vector_polyline, batch.num_polylines)
+    # Drop all vectors of polyline 3 but one: only polyline 3 may change.
+    members = (batch.vector_polyline == 3).nonzero().squeeze(1)
+    keep = torch.ones(batch.vectors.shape[0], dtype=torch.bool)
+    keep[members[1:]] = False
+    out = model(batch.vectors[keep], batch.vector_polyline[keep], batch.num_polylines)
+    others = torch.arange(batch.num_polylines) != 3
+    torch.testing.assert_close(out[others], base[others], rtol=0, atol=1e-6)
+
+
+def test_permutation_invariant_within_polylines(make_batch: Callable[..., Batch]) -> None:
+    torch.manual_seed(0)
+    batch = make_batch(3)
+    model = PolylineSubgraph(NUM_FEATURES, hidden=16)
+    base = model(batch.vectors, batch.vector_polyline, batch.num_polylines)
+    perm = torch.randperm(batch.vectors.shape[0], generator=torch.Generator().manual_seed(1))
+    out = model(batch.vectors[perm], batch.vector_polyline[perm], batch.num_polylines)
+    torch.testing.assert_close(out, base, rtol=1e-5, atol=1e-6)
+
+
+def test_gradients_flow_to_every_parameter(make_batch: Callable[..., Batch]) -> None:
+    torch.manual_seed(0)
+    batch = make_batch(4)
+    model = PolylineSubgraph(NUM_FEATURES, hidden=16)
+    out = model(batch.vectors, batch.vector_polyline, batch.num_polylines)
+    F.normalize(out, dim=1).sum().backward()
+    for name, parameter in model.named_parameters():
+        assert parameter.grad is not None and parameter.grad.abs().sum() > 0, name
+
+
+def test_rejects_zero_layers() -> None:
+    with pytest.raises(ValueError, match="at least one layer"):
+        PolylineSubgraph(NUM_FEATURES, num_layers=0)
+
+
+def test_max_pool_gradient_matches_torch_amax_without_ties() -> None:
+    generator = torch.Generator().manual_seed(0)
+    nodes = torch.rand(40, 8, generator=generator, dtype=torch.float64).requires_grad_()
+    vector_polyline = torch.sort(torch.randint(0, 6, (40,), generator=generator)).values
+    weights = torch.randn(7, 8, generator=generator, dtype=torch.float64)
+    (max_pool(nodes, vector_polyline, 7) * weights).sum().backward()
+    ours = nodes.grad
+    nodes.grad = None
+    index = vector_polyline[:, None].expand(-1, 8)
+    reference = torch.zeros(7, 8, dtype=torch.float64).scatter_reduce(0, index, nodes, "amax", include_self=False)
+    (reference * weights).sum().backward()
+    assert ours is not None and nodes.grad is not None
+    torch.testing.assert_close(ours, nodes.grad)

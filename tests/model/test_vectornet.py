@@ -1,0 +1,156 @@
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import pytest
+import torch
+
+from vectornet.data.paper_scene import AGENT_POLYLINES, AGENT_VECTORS, MAP_POLYLINES, MAP_VECTORS, paper_average_sample
+from vectornet.data.sample import Batch, collate
+from vectornet.losses import vectornet_loss
+from vectornet.model import ModelConfig, VectorNet
+
+SMALL = ModelConfig(hidden=16, global_width=16, decoder_hidden=16)
+
+
+def ade(pred_positions: torch.Tensor, batch: Batch) -> float:
+    return float(torch.linalg.vector_norm(pred_positions[:, 0] - batch.future, dim=-1).mean())
+
+
+@pytest.mark.parametrize("modes", [1, 6])
+def test_prediction_shapes(make_batch: Callable[..., Batch], modes: int) -> None:
+    torch.manual_seed(0)
+    batch = make_batch(0)
+    model = VectorNet(ModelConfig(hidden=16, global_width=16, modes=modes, heads=2))
+    pred = model(batch)
+    assert pred.trajectories.shape == (3, modes, 30, 2)
+    assert pred.log_scale.shape == (3, modes, 30)
+    assert pred.mode_logits.shape == (3, modes)
+    assert pred.attention.shape == (batch.num_polylines,)
+    assert pred.node_pred is None and pred.node_target is None
+    per_scene = torch.zeros(3).index_add_(0, batch.polyline_scene, pred.attention)
+    torch.testing.assert_close(per_scene, torch.ones(3))
+
+
+def test_other_scene_never_changes_a_target(make_batch: Callable[..., Batch]) -> None:
+    torch.manual_seed(0)
+    batch = make_batch(1, polylines=(4, 7, 5))
+    model = VectorNet(ModelConfig(hidden=16, global_width=16, global_layers=2)).eval()
+    base = model(batch)
+    vectors = batch.vectors.clone()
+    in_scene_1 = batch.polyline_scene[batch.vector_polyline] == 1
+    vectors[in_scene_1] = 100.0 * torch.randn(int(in_scene_1.sum()), vectors.shape[1])
+    changed = model(Batch(**{**batch.__dict__, "vectors": vectors}))
+    torch.testing.assert_close(changed.trajectories[[0, 2]], base.trajectories[[0, 2]], rtol=0, atol=1e-6)
+    assert not torch.allclose(changed.trajectories[1], base.trajectories[1])
+
+
+def test_batching_matches_single_scenes(make_batch: Callable[..., Batch]) -> None:
+    torch.manual_seed(0)
+    model = VectorNet(SMALL).eval()
+    samples = [paper_average_sample(seed) for seed in range(3)]
+    together = model(collate(samples)).trajectories
+    alone = torch.cat([model(collate([s])).trajectories for s in samples])
+    torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-5)
+
+
+def test_paper_scene_has_the_paper_counts() -> None:
+    sample = paper_average_sample(3)
+    counts = torch.bincount(torch.from_numpy(sample.vector_polyline))
+    assert sample.num_polylines == AGENT_POLYLINES + MAP_POLYLINES == 76
+    assert int(counts[:AGENT_POLYLINES].sum()) == AGENT_VECTORS == 590
+    assert int(counts[AGENT_POLYLINES:].sum()) == MAP_VECTORS == 205
+    assert sample.target_polyline == 0 and sample.future.shape == (30, 2)
+
+
+def test_gradients_reach_every_parameter() -> None:
+    torch.manual_seed(0)
+    batch = collate([paper_average_sample(seed) for seed in range(2)])
+    model = VectorNet(ModelConfig(hidden=16, global_width=16, modes=6))
+    pred = model(batch, model.sample_node_mask(batch, torch.Generator().manual_seed(0)))
+    vectornet_loss(pred, batch).total.backward()
+    for name, parameter in model.named_parameters():
+        assert parameter.grad is not None and torch.isfinite(parameter.grad).all(), name
+        assert parameter.grad.abs().sum() > 0, name
+
+
+def small_scenes(count: int, polylines: int = 8) -> Batch:
+    """The paper scene cut to its first polylines: the target's arc future stays learnable, training stays fast."""
+    samples = []
+    for seed in range(count):
+        sample = paper_average_sample(seed)
+        keep = sample.vector_polyline < polylines
+        samples.append(dataclasses.replace(
+            sample, vectors=sample.vectors[keep], vector_polyline=sample.vector_polyline[keep],
+            polyline_category=sample.polyline_category[:polylines], polyline_id_xy=sample.polyline_id_xy[:polylines],
+        ))
+    return collate(samples)
+
+
+def train(model: VectorNet, batch: Batch, steps: int, lr: float) -> tuple[list[float], list[float]]:
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    generator = torch.Generator().manual_seed(0)
+    losses, ades = [], []
+    for _ in range(steps):
+        pred = model(batch, model.sample_node_mask(batch, generator))
+        loss = vectornet_loss(pred, batch).total
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+        error = torch.linalg.vector_norm(pred.trajectories.detach() - batch.future[:, None], dim=-1)
+        ades.append(float(error.mean(-1).min(1).values.mean()))
+    return losses, ades
+
+
+@pytest.mark.usefixtures("single_thread")
+def test_tiny_model_overfits_a_handful_of_scenes() -> None:
+    torch.manual_seed(0)
+    losses, ades = train(VectorNet(SMALL), small_scenes(4), steps=300, lr=1e-2)
+    # NLL training is noisy step to step: judge the best of the last steps.
+    assert min(ades[-30:]) < ades[0] / 10
+    assert min(losses[-30:]) < losses[0] / 50
+
+
+@pytest.mark.usefixtures("single_thread")
+def test_six_modes_train() -> None:
+    torch.manual_seed(0)
+    model = VectorNet(ModelConfig(hidden=16, global_width=16, decoder_hidden=32, modes=6))
+    losses, ades = train(model, small_scenes(4), steps=200, lr=1e-2)
+    assert min(ades[-30:]) < ades[0] / 5
+    assert min(losses[-30:]) < losses[0] / 20
+
+
+def test_config_round_trip_and_validation() -> None:
+    config = ModelConfig(hidden=32, modes=6, heads=2, scaled_attention=True)
+    assert ModelConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(ValueError, match="unknown ModelConfig keys"):
+        ModelConfig.from_dict({"hiden": 3})
+    with pytest.raises(ValueError, match="positive"):
+        ModelConfig(hidden=0)
+    with pytest.raises(ValueError, match="divisible"):
+        ModelConfig(global_width=64, heads=5)
+    with pytest.raises(ValueError, match="mask_ratio"):
+        ModelConfig(mask_ratio=2.0)
+
+
+def test_rejects_wrong_feature_width(make_batch: Callable[..., Batch]) -> None:
+    batch = make_batch(0)
+    with pytest.raises(ValueError, match="features"):
+        VectorNet(ModelConfig(in_features=5))(batch)
+
+
+def test_flop_counter_sees_every_matmul() -> None:
+    """FlopCounterMode (2 FLOPs per multiply-add) must count every product, e.g. no uncounted in-place addmm_."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model = VectorNet().eval()
+    counter = FlopCounterMode(display=False)
+    with torch.inference_mode(), counter:
+        model(collate([paper_average_sample(0)]))
+    v, p = AGENT_VECTORS + MAP_VECTORS, AGENT_POLYLINES + MAP_POLYLINES
+    subgraph = v * (24 * 64 + 2 * 64 * 64) + p * 2 * 64 * 64
+    global_graph = p * 66 * 128 + 66 * 64 + 2 * p * 64
+    decoder = 64 * 64 + 64 * 90
+    assert counter.get_total_flops() == 2 * (subgraph + global_graph + decoder)

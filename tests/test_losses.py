@@ -1,0 +1,89 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from vectornet.data.sample import Batch
+from vectornet.losses import gaussian_nll, node_loss, trajectory_loss, vectornet_loss
+from vectornet.model.vectornet import Prediction
+
+
+def prediction(trajectories: torch.Tensor, log_scale: torch.Tensor, logits: torch.Tensor | None = None) -> Prediction:
+    b, k = trajectories.shape[:2]
+    return Prediction(
+        trajectories=trajectories,
+        log_scale=log_scale,
+        mode_logits=torch.zeros(b, k) if logits is None else logits,
+        attention=torch.zeros(0),
+        node_pred=None,
+        node_target=None,
+    )
+
+
+def test_nll_matches_hand_computation() -> None:
+    # One step: error (3, 4) -> squared distance 25, sigma = 2: NLL = 25 / (2·4) + 2·log 2 + log 2π.
+    nll = gaussian_nll(torch.tensor([[1.0, 1.0]]), torch.tensor([math.log(2.0)]), torch.tensor([[4.0, 5.0]]))
+    torch.testing.assert_close(nll, torch.tensor([25 / 8 + 2 * math.log(2.0) + math.log(2 * math.pi)]))
+    # Against an independent 2-D normal density.
+    mu, sigma, x = np.array([0.3, -1.2]), 0.7, np.array([1.1, 0.4])
+    density = np.exp(-np.sum((x - mu) ** 2) / (2 * sigma**2)) / (2 * np.pi * sigma**2)
+    ours = gaussian_nll(torch.tensor(mu), torch.tensor(math.log(sigma)), torch.tensor(x))
+    assert float(ours) == pytest.approx(-math.log(density))
+
+
+def test_trajectory_loss_is_masked_mean_over_valid_steps() -> None:
+    torch.manual_seed(0)
+    traj, log_scale, future = torch.randn(2, 1, 4, 2), 0.3 * torch.randn(2, 1, 4), torch.randn(2, 4, 2)
+    valid = torch.tensor([[True, True, False, True], [False, False, False, False]])
+    loss = trajectory_loss(prediction(traj, log_scale), future, valid)
+    nll = gaussian_nll(traj[:, 0], log_scale[:, 0], future)
+    torch.testing.assert_close(loss, nll[valid].mean())
+    # Garbage on invalid steps does not matter.
+    future2 = future.clone()
+    future2[~valid] = 1e6
+    torch.testing.assert_close(trajectory_loss(prediction(traj, log_scale), future2, valid), loss)
+
+
+def test_winner_takes_all_uses_closest_mode_and_trains_logits() -> None:
+    future = torch.zeros(1, 3, 2)
+    traj = torch.stack([torch.full((3, 2), 5.0), torch.full((3, 2), 0.1), torch.full((3, 2), -3.0)])[None]
+    log_scale = torch.zeros(1, 3, 3)
+    logits = torch.tensor([[0.5, -0.2, 1.0]], requires_grad=True)
+    loss = trajectory_loss(prediction(traj, log_scale, logits), future, torch.ones(1, 3, dtype=torch.bool))
+    expected = gaussian_nll(traj[0, 1], log_scale[0, 1], future[0]).mean() - torch.log_softmax(logits, 1)[0, 1]
+    torch.testing.assert_close(loss, expected)
+    loss.backward()
+    assert logits.grad is not None and logits.grad[0, 1] < 0  # pushes the winning mode's logit up
+
+
+def test_node_loss_huber_and_total() -> None:
+    pred = prediction(torch.zeros(1, 1, 2, 2), torch.zeros(1, 1, 2))
+    assert float(node_loss(pred)) == 0.0
+    pred.node_pred = torch.tensor([[0.0, 3.0]])
+    pred.node_target = torch.tensor([[0.5, 0.0]])
+    torch.testing.assert_close(node_loss(pred), torch.tensor((0.5 * 0.25 + (3.0 - 0.5)) / 2))
+    batch = Batch(
+        vectors=torch.zeros(1, 24), vector_polyline=torch.zeros(1, dtype=torch.long),
+        polyline_scene=torch.zeros(1, dtype=torch.long), polyline_category=torch.zeros(1, dtype=torch.long),
+        polyline_id_xy=torch.zeros(1, 2), polyline_offsets=torch.tensor([0, 1]),
+        target_polyline=torch.zeros(1, dtype=torch.long), history=torch.zeros(1, 3, 2),
+        history_valid=torch.ones(1, 3, dtype=torch.bool), future=torch.ones(1, 2, 2),
+        future_valid=torch.ones(1, 2, dtype=torch.bool), origin=torch.zeros(1, 2, dtype=torch.float64),
+        heading=torch.zeros(1, dtype=torch.float64), scenario_ids=["s"], track_ids=["t"],
+    )
+    out = vectornet_loss(pred, batch, alpha=0.5)
+    torch.testing.assert_close(out.total, out.traj + 0.5 * out.node)
+    torch.testing.assert_close(out.traj, torch.tensor(1.0 + math.log(2 * math.pi)))
+
+
+def test_gradients_flow_through_the_loss() -> None:
+    traj = torch.randn(3, 2, 5, 2, requires_grad=True)
+    log_scale = torch.zeros(3, 2, 5, requires_grad=True)
+    loss = trajectory_loss(prediction(traj, log_scale), torch.randn(3, 5, 2), torch.ones(3, 5, dtype=torch.bool))
+    loss.backward()
+    assert traj.grad is not None and log_scale.grad is not None
+    # Only one mode per sample gets the regression gradient.
+    assert ((traj.grad.abs().sum((2, 3)) > 0).sum(1) == 1).all()

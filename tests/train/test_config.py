@@ -1,0 +1,88 @@
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+from pathlib import Path
+
+import pytest
+import yaml
+
+from vectornet.model.vectornet import ModelConfig
+from vectornet.train.config import (
+    ConfigError,
+    DataConfig,
+    RunConfig,
+    TrainConfig,
+    default_config_dict,
+    load_config,
+    parse_override,
+)
+
+
+def test_defaults_are_the_papers_schedule() -> None:
+    cfg = load_config()
+    assert (cfg.train.lr, cfg.train.lr_decay, cfg.train.lr_decay_every, cfg.train.epochs) == (1e-3, 0.3, 5, 25)
+    assert cfg.train.batch_size == 64
+    assert cfg.model_config() == ModelConfig()
+
+
+def test_default_yaml_lists_every_field() -> None:
+    d = default_config_dict()
+    assert set(d["data"]) == {f.name for f in fields(DataConfig)}
+    assert set(d["train"]) == {f.name for f in fields(TrainConfig)}
+    assert set(d["model"]) == {f.name for f in fields(ModelConfig)} - {"in_features"}
+
+
+def test_file_then_set_overrides(tmp_path: Path) -> None:
+    path = tmp_path / "my.yaml"
+    path.write_text("train:\n  lr: 0.002\n  epochs: 3\nmodel:\n  hidden: 32\n")
+    cfg = load_config(path, ["train.lr=5e-4", "model.modes=6", "data.val=null", "train.grad_clip=1", "data.train=x"])
+    assert cfg.train.lr == 5e-4 and isinstance(cfg.train.lr, float)
+    assert cfg.train.epochs == 3
+    assert cfg.train.grad_clip == 1.0
+    assert cfg.model_config().hidden == 32 and cfg.model_config().modes == 6
+    assert cfg.data.val is None and cfg.data.train == "x"
+
+
+@pytest.mark.parametrize(
+    ("overrides", "needle"),
+    [
+        (["train.learning_rate=1"], "learning_rate"),
+        (["model.hiden=3"], "hiden"),
+        (["optim.lr=1"], "optim"),
+        (["train.lr"], "section.key=value"),
+        (["train.epochs=many"], "train.epochs"),
+        (["train.prefetch=3"], "train.prefetch"),
+    ],
+)
+def test_bad_overrides_name_the_key(overrides: list[str], needle: str) -> None:
+    with pytest.raises(ConfigError, match=needle):
+        load_config(None, overrides)
+
+
+def test_unknown_key_in_file_names_file_and_key(tmp_path: Path) -> None:
+    path = tmp_path / "bad.yaml"
+    path.write_text("train:\n  epoch: 3\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml.*epoch"):
+        load_config(path)
+
+
+def test_missing_file_is_a_config_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "nope.yaml")
+
+
+def test_save_round_trips(tmp_path: Path) -> None:
+    cfg = load_config(None, ["train.seed=7", "model.hidden=24"])
+    cfg.save(tmp_path)
+    assert RunConfig.from_dict(yaml.safe_load((tmp_path / "config.yaml").read_text())) == cfg
+    assert RunConfig.from_dict(json.loads((tmp_path / "config.json").read_text())) == cfg
+    assert load_config(tmp_path / "config.yaml") == cfg
+
+
+def test_parse_override_yaml_scalars() -> None:
+    assert parse_override("train.lr=0.5") == ("train", "lr", 0.5)
+    # YAML 1.1 reads 1e-3 as a string; the float field still takes it.
+    assert load_config(None, ["train.lr=1e-3", "model.mask_ratio=2e-1"]).train.lr == 1e-3
+    assert parse_override("train.prefetch=false") == ("train", "prefetch", False)
+    assert parse_override("data.train=caches/a b") == ("data", "train", "caches/a b")

@@ -1,0 +1,131 @@
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from vectornet.cli import main
+from vectornet.model.vectornet import ModelConfig, VectorNet
+from vectornet.train.checkpoint import save_checkpoint
+from vectornet.train.config import RunConfig
+from vectornet.train.evaluate import (
+    evaluate_constant_velocity,
+    evaluate_model,
+    format_table,
+    headline_metrics,
+    write_predictions,
+)
+from vectornet.train.trainer import LAST, train
+
+Stores = tuple[Any, Any]
+K1_KEYS = {"ADE", "DE@1s", "DE@2s", "DE@3s", "samples"}
+K6_KEYS = K1_KEYS | {"minADE@6", "minFDE@6", "MR@6"}
+
+
+def _model(modes: int = 1) -> VectorNet:
+    torch.manual_seed(0)
+    return VectorNet(ModelConfig(hidden=16, global_width=16, decoder_hidden=16, subgraph_layers=2, modes=modes))
+
+
+@pytest.fixture
+def cache_dir(tmp_path: Path, tiny_stores: Stores) -> Path:
+    out = tmp_path / "cache"
+    tiny_stores[1].save(out / "part-00000.npz")
+    return out
+
+
+@pytest.fixture
+def checkpoint(tmp_path: Path, tiny_stores: Stores, make_config: Callable[..., RunConfig]) -> Path:
+    run = tmp_path / "run"
+    train(make_config(epochs=1), run, train_store=tiny_stores[0])
+    return run / LAST
+
+
+@pytest.mark.parametrize(("modes", "keys"), [(1, K1_KEYS), (6, K6_KEYS)])
+def test_headline_keys(tiny_stores: Stores, modes: int, keys: set[str]) -> None:
+    metrics = headline_metrics(evaluate_model(_model(modes), tiny_stores[1], batch_size=5).compute())
+    assert set(metrics) == keys
+    assert metrics["samples"] == len(tiny_stores[1])
+    assert all(np.isfinite(v) and v >= 0 for v in metrics.values())
+
+
+def test_constant_velocity_on_the_same_samples(tiny_stores: Stores) -> None:
+    metrics = evaluate_constant_velocity(tiny_stores[1]).compute()
+    assert metrics["samples"] == len(tiny_stores[1]) and metrics["DE@3s"] >= metrics["DE@1s"] >= 0
+
+
+def test_evaluate_command(
+    tmp_path: Path, cache_dir: Path, checkpoint: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "eval"
+    rc = main(["-q", "evaluate", "--checkpoint", str(checkpoint), "--data", str(cache_dir), "--output", str(out),
+               "--baseline", "constant_velocity", "--device", "cpu"])
+    assert rc == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) == K1_KEYS
+    assert set(json.loads((out / "metrics_constant_velocity.json").read_text())) == K1_KEYS
+    with (out / "per_scenario.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == metrics["samples"]
+    assert {"scenario_id", "track_id", "ADE", "DE@3s"} <= rows[0].keys()
+    table = capsys.readouterr().out
+    assert "| vectornet |" in table and "| constant_velocity |" in table
+
+
+def test_baseline_alone_and_bad_input(tmp_path: Path, cache_dir: Path) -> None:
+    out = tmp_path / "cv"
+    assert main(["-q", "evaluate", "--data", str(cache_dir), "--baseline", "constant_velocity", "--output",
+                 str(out)]) == 0
+    assert set(json.loads((out / "metrics.json").read_text())) == K1_KEYS
+    assert main(["-q", "evaluate", "--data", str(cache_dir)]) == 2
+    assert main(["-q", "evaluate", "--data", str(tmp_path / "missing"), "--baseline", "constant_velocity"]) == 2
+
+
+def test_predictions_are_in_the_map_frame(tmp_path: Path, tiny_stores: Stores) -> None:
+    store = tiny_stores[1]
+    model = _model(modes=2).eval()
+    path = tmp_path / "pred.parquet"
+    rows = write_predictions(model, store, path, batch_size=4)
+    table = pq.read_table(path).to_pandas()
+    t = model.config.future_steps
+    assert rows == len(table) == len(store) * 2 * t
+    assert list(table.columns) == ["scenario_id", "track_id", "mode", "probability", "step", "x", "y", "scale"]
+    with torch.no_grad():
+        pred = model(store.batch(np.arange(len(store))))
+    for i in (0, len(store) - 1):
+        sample = store[i]
+        expected = sample.to_map_frame(pred.trajectories[i].double().numpy())  # [K, T, 2]
+        got = table[(table.scenario_id == sample.scenario_id) & (table.track_id == sample.track_id)]
+        got = got.sort_values(["mode", "step"])
+        np.testing.assert_allclose(got[["x", "y"]].to_numpy().reshape(2, t, 2), expected, atol=1e-6)
+        probs = got.groupby("mode").probability.first().to_numpy()
+        np.testing.assert_allclose(probs, torch.softmax(pred.mode_logits[i], -1).numpy(), rtol=1e-6)
+        assert (got.scale > 0).all()
+
+
+def test_predict_command(tmp_path: Path, cache_dir: Path, checkpoint: Path) -> None:
+    out = tmp_path / "p.parquet"
+    assert main(["-q", "predict", "--checkpoint", str(checkpoint), "--data", str(cache_dir), "--output",
+                 str(out)]) == 0
+    assert pq.read_table(out).num_rows > 0
+
+
+def test_format_table() -> None:
+    table = format_table({"a": {"ADE": 1.0, "DE@1s": 0.5, "DE@2s": 1.0, "DE@3s": 2.0, "samples": 3.0}})
+    assert table.splitlines()[0] == "| method | ADE | DE@1s | DE@2s | DE@3s | samples |"
+    assert "| a | 1.000 | 0.500 | 1.000 | 2.000 | 3 |" in table
+
+
+def test_checkpoint_written_by_hand_evaluates(tmp_path: Path, tiny_stores: Stores) -> None:
+    model = _model()
+    path = save_checkpoint(tmp_path / "m.pt", {"model_config": model.config.to_dict(), "model": model.state_dict()})
+    tiny_stores[1].save(tmp_path / "c" / "part-00000.npz")
+    assert main(["-q", "evaluate", "--checkpoint", str(path), "--data", str(tmp_path / "c"), "--output",
+                 str(tmp_path / "e")]) == 0

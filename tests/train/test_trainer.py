@@ -1,0 +1,101 @@
+from __future__ import annotations
+
+import csv
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from vectornet.errors import CheckpointError
+from vectornet.train.config import RunConfig
+from vectornet.train.data import epoch_permutation, rank_steps
+from vectornet.train.trainer import BEST, LAST, METRICS_CSV, train
+
+Stores = tuple[Any, Any]
+MakeConfig = Callable[..., RunConfig]
+
+
+def _weights(path: Path) -> dict[str, torch.Tensor]:
+    return torch.load(path, weights_only=True)["model"]
+
+
+def _assert_same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def _csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(f)]
+
+
+def test_resume_equals_uninterrupted(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
+    train_store, val_store = tiny_stores
+    train(make_config(epochs=2), tmp_path / "straight", train_store=train_store, val_store=val_store)
+    train(make_config(epochs=1), tmp_path / "resumed", train_store=train_store, val_store=val_store)
+    first = torch.load(tmp_path / "resumed" / LAST, weights_only=True)
+    assert first["epoch"] == 1
+    train(make_config(epochs=2), tmp_path / "resumed", train_store=train_store, val_store=val_store, resume=True)
+    straight = torch.load(tmp_path / "straight" / LAST, weights_only=True)
+    resumed = torch.load(tmp_path / "resumed" / LAST, weights_only=True)
+    _assert_same(straight["model"], resumed["model"])
+    assert straight["optimizer"]["param_groups"][0]["lr"] == resumed["optimizer"]["param_groups"][0]["lr"]
+    assert straight["best_metric"] == resumed["best_metric"]
+    assert _csv(tmp_path / "straight" / METRICS_CSV) == _csv(tmp_path / "resumed" / METRICS_CSV)
+
+
+def test_same_seed_same_weights(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
+    train_store, _ = tiny_stores
+    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
+        train(make_config(epochs=1, seed=seed, prefetch=name != "b"), tmp_path / name, train_store=train_store)
+    _assert_same(_weights(tmp_path / "a" / LAST), _weights(tmp_path / "b" / LAST))
+    c = _weights(tmp_path / "c" / LAST)
+    assert any(not torch.equal(v, c[k]) for k, v in _weights(tmp_path / "a" / LAST).items())
+
+
+def test_run_outputs(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
+    train_store, val_store = tiny_stores
+    result = train(make_config(epochs=2, tensorboard=True), tmp_path, train_store=train_store, val_store=val_store)
+    assert result.epochs_completed == 2
+    for name in (LAST, BEST, METRICS_CSV, "config.yaml", "config.json"):
+        assert (tmp_path / name).is_file(), name
+    assert any((tmp_path / "tensorboard").iterdir())
+    rows = _csv(tmp_path / METRICS_CSV)
+    assert [r["epoch"] for r in rows] == ["1", "2"]
+    assert {"lr", "train_loss", "train_traj", "train_node", "val_ADE", "val_DE@3s"} <= rows[0].keys()
+    assert float(rows[1]["lr"]) == pytest.approx(float(rows[0]["lr"]) * 0.3)
+    best = torch.load(tmp_path / BEST, weights_only=True)
+    assert best["best_metric"] == min(float(r["val_DE@3s"]) for r in rows)
+    assert result.best_metric == best["best_metric"]
+
+
+def test_loss_goes_down(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
+    train_store, _ = tiny_stores
+    result = train(make_config(epochs=4, lr_decay_every=5, lr=3e-3), tmp_path, train_store=train_store)
+    assert result.history[-1]["train_traj"] < result.history[0]["train_traj"]
+
+
+def test_resume_with_another_model_is_refused(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
+    train_store, _ = tiny_stores
+    train(make_config(epochs=1), tmp_path, train_store=train_store)
+    with pytest.raises(CheckpointError, match=r"last\.pt: model config does not match \(hidden"):
+        train(make_config(model={"hidden": 24}, epochs=2), tmp_path, train_store=train_store, resume=True)
+    with pytest.raises(CheckpointError, match="not found"):
+        train(make_config(epochs=2), tmp_path / "empty", train_store=train_store, resume=True)
+
+
+def test_rank_slices_are_disjoint_and_cover() -> None:
+    order = epoch_permutation(103, seed=3, epoch=2)
+    assert np.array_equal(order, epoch_permutation(103, seed=3, epoch=2))
+    assert not np.array_equal(order, epoch_permutation(103, seed=3, epoch=1))
+    ranks = [rank_steps(order, 16, r, 3) for r in range(3)]
+    assert len({len(steps) for steps in ranks}) == 1
+    taken = np.concatenate([np.concatenate(steps) for steps in ranks])
+    assert taken.size == np.unique(taken).size == 103
+    single = rank_steps(order, 16, 0, 1)
+    assert np.array_equal(np.concatenate(single), order)
+    assert len(rank_steps(order[:17], 16, 1, 2)) == 1  # the 1-sample tail cannot feed 2 ranks

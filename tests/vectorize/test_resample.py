@@ -1,0 +1,106 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vectornet.vectorize.resample import close_polygons, offsets_from_counts, ragged_arange, resample_polylines
+
+coord = st.floats(-100, 100, allow_nan=False, width=32)
+polyline = st.lists(st.tuples(coord, coord), min_size=0, max_size=8)
+
+
+def _flatten(lines: list[list[tuple[float, float]]]) -> tuple[np.ndarray, np.ndarray]:
+    counts = np.array([len(p) for p in lines], dtype=np.int64)
+    xy = np.array([pt for p in lines for pt in p], dtype=np.float64).reshape(-1, 2)
+    return xy, offsets_from_counts(counts)
+
+
+def test_straight_line_is_uniform_and_keeps_end() -> None:
+    xy = np.array([[0.0, 0.0], [3.0, 0.0], [7.0, 0.0]])
+    out, off = resample_polylines(xy, np.array([0, 3]), 2.0)
+    np.testing.assert_allclose(out[:, 0], [0, 2, 4, 6, 7])
+    np.testing.assert_allclose(out[:, 1], 0)
+    assert off.tolist() == [0, 5]
+
+
+def test_exact_multiple_has_no_duplicate_end() -> None:
+    out, _ = resample_polylines(np.array([[0.0, 0.0], [4.0, 0.0]]), np.array([0, 2]), 2.0)
+    np.testing.assert_allclose(out[:, 0], [0, 2, 4])
+
+
+def test_polygon_is_closed() -> None:
+    square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
+    out, off = resample_polylines(square, np.array([0, 4]), 1.0, closed=np.array([True]))
+    assert off.tolist() == [0, 9]
+    np.testing.assert_allclose(out[0], out[-1])
+    np.testing.assert_allclose(np.linalg.norm(np.diff(out, axis=0), axis=1), 1.0)
+
+
+def test_close_polygons_leaves_closed_and_open_ones() -> None:
+    xy = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [5.0, 5.0], [6.0, 5.0]])
+    out, off = close_polygons(xy, np.array([0, 3, 5]), np.array([True, False]))
+    np.testing.assert_array_equal(out, xy)
+    assert off.tolist() == [0, 3, 5]
+
+
+def test_degenerate_polylines() -> None:
+    xy = np.array([[1.0, 1.0], [2.0, 2.0], [2.0, 2.0], [2.0, 2.0]])
+    out, off = resample_polylines(xy, np.array([0, 0, 1, 4, 4]), 0.5)
+    assert off.tolist() == [0, 0, 1, 2, 2]  # empty stays empty, a point and a zero-length line become one point
+    np.testing.assert_array_equal(out, [[1.0, 1.0], [2.0, 2.0]])
+
+
+def test_bad_spacing() -> None:
+    with pytest.raises(ValueError, match="spacing"):
+        resample_polylines(np.zeros((2, 2)), np.array([0, 2]), 0.0)
+
+
+def test_ragged_arange() -> None:
+    group, within = ragged_arange(np.array([2, 0, 3]))
+    assert group.tolist() == [0, 0, 2, 2, 2]
+    assert within.tolist() == [0, 1, 0, 1, 2]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(polyline, min_size=1, max_size=6), st.floats(0.3, 5.0))
+def test_batched_equals_one_by_one_and_spacing(lines: list[list[tuple[float, float]]], spacing: float) -> None:
+    xy, off = _flatten(lines)
+    out, out_off = resample_polylines(xy, off, spacing)
+    for k, line in enumerate(lines):
+        one, _ = resample_polylines(*_flatten([line]), spacing)
+        got = out[out_off[k] : out_off[k + 1]]
+        np.testing.assert_allclose(got, one, atol=1e-9)
+        if not line:
+            assert got.shape[0] == 0
+            continue
+        pts = np.asarray(line, dtype=np.float64)
+        np.testing.assert_allclose(got[0], pts[0], atol=1e-9)
+        np.testing.assert_allclose(got[-1], pts[-1], atol=1e-9)
+        length = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
+        # Key points every `spacing` of arc length, then the end point: chords never exceed the spacing.
+        chords = np.linalg.norm(np.diff(got, axis=0), axis=1)
+        assert np.all(chords <= spacing + 1e-6)
+        if length > 1e-5 * spacing:
+            assert got.shape[0] == int(np.ceil(length / spacing - 1e-6)) + 1
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.floats(-50, 50),
+    st.floats(-50, 50),
+    st.floats(-np.pi, np.pi),
+    st.lists(st.floats(0.01, 10.0), min_size=1, max_size=6),
+    st.floats(0.3, 4.0),
+)
+def test_spacing_uniform_along_straight_lines(
+    x0: float, y0: float, angle: float, steps: list[float], spacing: float
+) -> None:
+    along = np.concatenate([[0.0], np.cumsum(steps)])
+    direction = np.array([np.cos(angle), np.sin(angle)])
+    xy = np.array([x0, y0]) + along[:, None] * direction
+    out, _ = resample_polylines(xy, np.array([0, xy.shape[0]]), spacing)
+    gaps = np.linalg.norm(np.diff(out, axis=0), axis=1)
+    np.testing.assert_allclose(gaps[:-1], spacing, rtol=1e-9, atol=1e-9)
+    assert 0 < gaps[-1] <= spacing + 1e-9
