@@ -87,3 +87,24 @@ def test_gradients_flow_through_the_loss() -> None:
     assert traj.grad is not None and log_scale.grad is not None
     # Only one mode per sample gets the regression gradient.
     assert ((traj.grad.abs().sum((2, 3)) > 0).sum(1) == 1).all()
+
+
+def test_beta_nll_of_one_gives_the_mean_a_scale_free_gradient() -> None:
+    from vectornet.losses import trajectory_loss
+    from vectornet.model.vectornet import Prediction
+
+    future = torch.ones(1, 4, 2)
+    grads = []
+    for log_scale in (0.0, 2.0):
+        positions = torch.zeros(1, 1, 4, 2, requires_grad=True)
+        pred = Prediction(positions, torch.full((1, 1, 4), log_scale), torch.zeros(1, 1),
+                          torch.zeros(1), None, None)
+        trajectory_loss(pred, future, torch.ones(1, 4, dtype=torch.bool), nll_beta=1.0).backward()
+        assert positions.grad is not None
+        grads.append(positions.grad.clone())
+    torch.testing.assert_close(grads[0], grads[1])
+    plain_scale = torch.zeros(1, 1, 4, 2, requires_grad=True)
+    trajectory_loss(Prediction(plain_scale, torch.full((1, 1, 4), 2.0), torch.zeros(1, 1), torch.zeros(1), None, None),
+                    future, torch.ones(1, 4, dtype=torch.bool)).backward()
+    assert plain_scale.grad is not None
+    assert plain_scale.grad.abs().sum() < grads[1].abs().sum()

@@ -1,4 +1,4 @@
-"""The ``vectornet`` command line: preprocess, train, evaluate, predict, visualize, demo."""
+"""The ``vectornet`` command line: preprocess, train, evaluate, predict, visualize, demo, experiment."""
 
 from __future__ import annotations
 
@@ -82,6 +82,7 @@ def _add_model_args(p: argparse.ArgumentParser, *, required: bool = True) -> Non
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     from vectornet.data.preprocess import add_preprocess_arguments
+    from vectornet.experiments.cli import add_experiment_parser
 
     parser = argparse.ArgumentParser(
         prog="vectornet", formatter_class=_Formatter,
@@ -138,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--minutes", type=float, default=DEFAULT_MINUTES, help="training time budget")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_experiment_parser(sub)
     return parser
 
 
@@ -253,6 +255,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from vectornet.experiments.cli import run_experiment
+
+    return run_experiment(args)
+
+
 _COMMANDS: Final[dict[str, Callable[[argparse.Namespace], int]]] = {
     "preprocess": _cmd_preprocess,
     "train": _cmd_train,
@@ -260,6 +268,7 @@ _COMMANDS: Final[dict[str, Callable[[argparse.Namespace], int]]] = {
     "predict": _cmd_predict,
     "visualize": _cmd_visualize,
     "demo": _cmd_demo,
+    "experiment": _cmd_experiment,
 }
 
 

@@ -34,7 +34,7 @@ from vectornet.vectorize.config import VectorizeConfig
 
 DEFAULT_SCENES: Final = 3000
 DEFAULT_TEST_SCENES: Final = 500
-DEFAULT_MINUTES: Final = 5.0
+DEFAULT_MINUTES: Final = 6.5
 DEFAULT_EPOCHS: Final = 25
 VAL_FRACTION: Final = 0.1
 PICTURES: Final = 6
@@ -181,9 +181,10 @@ def run_demo(
     timings["generate_s"] = time.perf_counter() - t0
     logger.info("synthetic scenes: %d train (%d targets), %d val (%d), %d test (%d) in %.0f s", len(train_keys),
                 len(train_store), val_scenes, len(val_store), test_scenes, len(test_store), timings["generate_s"])
-    # The paper decays every 5 of 25 epochs; a shorter run keeps about three decays.
+    # The paper decays every 5 of 25 epochs; a shorter run decays in its last third only, because the
+    # Gaussian NLL spends its first few hundred steps growing sigma before the positions move.
     config = dataclasses.replace(config, train=dataclasses.replace(
-        config.train, epochs=n_epochs, lr_decay_every=min(5, max(1, math.ceil(n_epochs / 3))),
+        config.train, epochs=n_epochs, lr_decay_every=min(5, max(2, math.ceil(n_epochs / 3))),
         max_minutes=minutes if epochs is None else None))
     logger.info("training %d epochs (lr x%.1f every %d)", n_epochs, config.train.lr_decay,
                 config.train.lr_decay_every)

@@ -42,15 +42,25 @@ def gaussian_nll(positions: torch.Tensor, log_scale: torch.Tensor, target: torch
     return 0.5 * squared * torch.exp(-2.0 * log_scale) + 2.0 * log_scale + _LOG_2PI
 
 
-def trajectory_loss(pred: Prediction, future: torch.Tensor, future_valid: torch.Tensor) -> torch.Tensor:
-    """``L_traj``: winner-takes-all Gaussian NLL over the valid steps plus the mode cross-entropy (K > 1)."""
+def trajectory_loss(
+    pred: Prediction, future: torch.Tensor, future_valid: torch.Tensor, nll_beta: float = 0.0
+) -> torch.Tensor:
+    """``L_traj``: winner-takes-all Gaussian NLL over the valid steps plus the mode cross-entropy (K > 1).
+
+    ``nll_beta > 0`` weights each step's NLL by ``σ^(2β)`` without gradient (β-NLL, Seitzer et al., ICLR 2022):
+    the mean's gradient then scales as ``1/σ^(2-2β)`` instead of ``1/σ²``, so steps the model is unsure of
+    (the long horizons, early in training) still pull the mean. ``0`` is the paper's plain NLL.
+    """
     valid = future_valid.to(pred.trajectories.dtype)  # [B, T]
     steps = valid.sum()
     with torch.no_grad():
         distance = torch.linalg.vector_norm(pred.trajectories - future.unsqueeze(1), dim=-1)  # [B, K, T]
         best = (distance * valid.unsqueeze(1)).sum(-1).argmin(1)  # same argmin as the masked mean
     rows = torch.arange(best.shape[0], device=best.device)
-    nll = gaussian_nll(pred.trajectories[rows, best], pred.log_scale[rows, best], future)  # [B, T]
+    log_scale = pred.log_scale[rows, best]
+    nll = gaussian_nll(pred.trajectories[rows, best], log_scale, future)  # [B, T]
+    if nll_beta:
+        nll = nll * torch.exp(2.0 * nll_beta * log_scale.detach())
     loss = (nll * valid).sum() / steps.clamp(min=1.0)
     if pred.mode_logits.shape[1] > 1:
         has_future = future_valid.any(1)
@@ -66,8 +76,8 @@ def node_loss(pred: Prediction) -> torch.Tensor:
     return F.huber_loss(pred.node_pred, pred.node_target, delta=1.0)
 
 
-def vectornet_loss(pred: Prediction, batch: Batch, alpha: float = 1.0) -> LossOutput:
-    """``L = L_traj + alpha * L_node`` for a batch (the paper uses ``alpha = 1``)."""
-    traj = trajectory_loss(pred, batch.future, batch.future_valid)
+def vectornet_loss(pred: Prediction, batch: Batch, alpha: float = 1.0, nll_beta: float = 0.0) -> LossOutput:
+    """``L = L_traj + alpha * L_node`` for a batch (the paper uses ``alpha = 1`` and ``nll_beta = 0``)."""
+    traj = trajectory_loss(pred, batch.future, batch.future_valid, nll_beta)
     node = node_loss(pred)
     return LossOutput(total=traj + alpha * node, traj=traj, node=node)

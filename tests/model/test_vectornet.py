@@ -145,12 +145,51 @@ def test_flop_counter_sees_every_matmul() -> None:
     """FlopCounterMode (2 FLOPs per multiply-add) must count every product, e.g. no uncounted in-place addmm_."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    model = VectorNet().eval()
-    counter = FlopCounterMode(display=False)
-    with torch.inference_mode(), counter:
-        model(collate([paper_average_sample(0)]))
     v, p = AGENT_VECTORS + MAP_VECTORS, AGENT_POLYLINES + MAP_POLYLINES
     subgraph = v * (24 * 64 + 2 * 64 * 64) + p * 2 * 64 * 64
     global_graph = p * 66 * 128 + 66 * 64 + 2 * p * 64
-    decoder = 64 * 64 + 64 * 90
-    assert counter.get_total_flops() == 2 * (subgraph + global_graph + decoder)
+    # The paper's decoder reads the 64-wide global output; with target_skip also the 64-wide polyline feature.
+    for config, decoder_in in ((ModelConfig.paper(), 64), (ModelConfig(), 128)):
+        model = VectorNet(config).eval()
+        counter = FlopCounterMode(display=False)
+        with torch.inference_mode(), counter:
+            model(collate([paper_average_sample(0)]))
+        decoder = decoder_in * 64 + 64 * 90
+        assert counter.get_total_flops() == 2 * (subgraph + global_graph + decoder)
+
+
+def test_cv_residual_adds_the_decoder_to_constant_velocity(make_batch: Callable[..., Batch]) -> None:
+    from vectornet.baselines.constant_velocity import constant_velocity
+
+    batch = make_batch(2)
+    model = VectorNet(dataclasses.replace(SMALL, cv_residual=True)).eval()
+    last = model.decoder.mlp[-1]
+    assert isinstance(last, torch.nn.Linear)
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+        pred = model(batch)
+    expected = constant_velocity(batch.history, batch.history_valid, 30, 10.0)
+    torch.testing.assert_close(pred.trajectories[:, 0], expected)
+
+
+def test_target_skip_feeds_the_target_polyline_to_the_decoder(make_batch: Callable[..., Batch]) -> None:
+    batch = make_batch(3)
+    seen: list[torch.Tensor] = []
+    for config in (dataclasses.replace(SMALL, target_skip=False), dataclasses.replace(SMALL, target_skip=True)):
+        model = VectorNet(config).eval()
+        model.decoder.register_forward_hook(lambda _m, args, _o: seen.append(args[0]))
+        polylines = torch.nn.functional.normalize(
+            model.subgraph(batch.vectors, batch.vector_polyline, batch.num_polylines), dim=1
+        )
+        with torch.no_grad():
+            model(batch)
+        if config.target_skip:
+            torch.testing.assert_close(seen[-1][:, 16:], polylines[batch.target_polyline].detach())
+    assert seen[0].shape[1] == 16 and seen[1].shape[1] == 32
+
+
+def test_paper_config_is_the_papers_decoder() -> None:
+    paper = ModelConfig.paper()
+    assert not paper.target_skip and not paper.cv_residual
+    assert ModelConfig.paper(hidden=128).hidden == 128

@@ -21,6 +21,9 @@ model:
   node_completion: true
   mask_ratio: 0.15
   node_loss_weight: 1.0
+  target_skip: true      # beyond the paper: the decoder also reads the target's own polyline feature
+  cv_residual: true      # beyond the paper: predict a correction to constant velocity
+  hz: 10.0               # sampling rate, for the constant-velocity prior
 train:
   epochs: 25
   batch_size: 64
@@ -31,6 +34,7 @@ train:
   weight_decay: 0.0
   grad_clip: null
   alpha: 1.0
+  nll_beta: 0.0         # 0: the paper's Gaussian NLL; 0.5: beta-NLL
   seed: 0
   device: auto
   prefetch: true

@@ -207,9 +207,9 @@ def findings(results: Mapping[str, Mapping[str, Any]], flops: Mapping[str, Any],
     map_yes, all_yes = (_table2_metrics(res, c, True) for c in ("map", "map+agents"))
     if none and map_no:
         g = _gain(_de3(none), _de3(map_no))
-        strength = "a lot" if g >= STRONG_GAIN else ("a little" if g > 0 else "not at all")
+        strength = "helps a lot" if g >= STRONG_GAIN else ("helps a little" if g > 0 else "does not help here")
         out.append(f"{label}: map context helps a lot: {_verdict(g >= STRONG_GAIN)}; DE@3s {_de3(none):.2f} m "
-                   f"(no context) -> {_de3(map_no):.2f} m (map), {g:+.1%}, i.e. it helps {strength}.")
+                   f"(no context) -> {_de3(map_no):.2f} m (map), {g:+.1%} (positive: lower error), i.e. it {strength}.")
     else:
         out.append(f"{label}: map context helps a lot: {_verdict(None)}.")
     pairs = [(a, b, nc) for a, b, nc in ((map_no, all_no, "without"), (map_yes, all_yes, "with")) if a and b]
@@ -234,6 +234,15 @@ def findings(results: Mapping[str, Mapping[str, Any]], flops: Mapping[str, Any],
     else:
         out.append(f"{label}: node completion helps at long horizons: {_verdict(None)}.")
     best = best_convnet(results, dataset)
+    cv = res.get("baselines", {}).get("methods", {}).get("Constant Velocity (mean over the last 1 s)")
+    trained = [m for m in (none, map_no, all_no, map_yes, all_yes) if m]
+    caveat: list[str] = []
+    if cv and trained and min(_de3(m) for m in trained) > _de3(cv):
+        best_vn = min(_de3(m) for m in trained)
+        caveat.append(f"{label}: caveat: every VectorNet cell (best DE@3s {best_vn:.2f} m) is still "
+                      f"worse than constant velocity ({_de3(cv):.2f} m), so the schedule was too short for the "
+                      "comparisons above to test the paper's claims; rerun with more epochs and samples "
+                      "(benchmarks/gpu.sh).")
     if paper_dataset(dataset) == "argoverse1" and dataset != "synthetic":
         if best and all_yes:
             vn_g = flops.get("vectornet", {}).get("gflops_per_target", math.nan)
@@ -246,7 +255,7 @@ def findings(results: Mapping[str, Mapping[str, Any]], flops: Mapping[str, Any],
                        f"({vn_g / conv_g:.1%} of the ConvNet's).")
         else:
             out.append(f"{label}: VectorNet beats the best ConvNet: {_verdict(None)}.")
-    return out
+    return out + caveat
 
 
 # Curves.
@@ -305,7 +314,8 @@ def _provenance_lines(res: Mapping[str, Any]) -> list[str]:
 
 
 def _train_size_note(res: Mapping[str, Any], dataset: str) -> str:
-    sizes = [int(v) for v in res.get("baselines", {}).get("train_samples", {}).values()]
+    sizes = [int(v) for k, v in res.get("baselines", {}).get("train_samples", {}).items()
+             if not k.startswith("Nearest Neighbor")]
     sizes += [int(r["train_samples"]) for r in res.get("ablations", {}).get("cells", [])]
     if not sizes:
         return ""
@@ -358,7 +368,10 @@ def render_report(results_dir: Path, doc_path: Path, datasets: Sequence[str], *,
         lin = is_linear(growth) if growth else False
         lines.append(f"- FLOPs grow linearly with the number of targets n: {_verdict(lin)} "
                      f"({len(growth)} values of n measured).")
-    lines += ["", "## Table 5: K=1 comparison (paper: Argoverse test set; ours: validation)", ""]
+    lines += ["", "## Table 5: K=1 comparison", "",
+              "Ours: validation. Paper: constant velocity, nearest neighbour and LSTM ED on the Argoverse test set "
+              "(Table 5; VectorNet there: DE@3s 4.01, ADE 1.81); the ConvNet and VectorNet rows on validation "
+              "(Tables 1, 2 and 4), the in-house column from Tables 1 and 2.", ""]
     for d in present:
         lines += [f"### {DATASET_LABELS.get(d, d)}", "", table5(results, d), ""]
     lines += ["## Table 1: ConvNet resolution, kernel and crop", "", table1(results, present), "",

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from vectornet.baselines.constant_velocity import constant_velocity
 from vectornet.data.sample import Batch
 from vectornet.model.decoder import TrajectoryDecoder
 from vectornet.model.global_graph import ID_FEATURES, GlobalGraph, QueryLayout, SceneLayout, identifier_embedding
@@ -29,7 +30,21 @@ from vectornet.vectorize.features import NUM_FEATURES
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Architecture and auxiliary-task settings (defaults: the paper's §4.1.4 model)."""
+    """Architecture and auxiliary-task settings.
+
+    The encoder (subgraph, global graph, node completion) is the paper's §4.1.4 model. Two decoder options go
+    beyond the paper and are on by default, because on the 3,552 Argoverse 1 training sequences available here
+    the paper's decoder does not beat constant velocity within its 25-epoch schedule (README, docs/results.md):
+
+    * ``target_skip``: the decoder reads the target's own polyline feature beside its global-graph output. The
+      paper decodes the global output alone, a softmax-weighted mix of value vectors that must first learn to
+      attend sharply to the target's own polyline to recover its motion.
+    * ``cv_residual``: the decoded trajectory is a correction added to the constant-velocity extrapolation of the
+      target's history (mean velocity of the last second, ``hz`` steps), so training starts from the classic
+      baseline instead of from zero.
+
+    :meth:`paper` returns the paper's model exactly (both off).
+    """
 
     in_features: int = NUM_FEATURES
     hidden: int = 64
@@ -44,6 +59,9 @@ class ModelConfig:
     node_completion: bool = True
     mask_ratio: float = 0.15
     node_loss_weight: float = 1.0
+    target_skip: bool = True
+    cv_residual: bool = True
+    hz: float = 10.0
 
     def __post_init__(self) -> None:
         positive = ("in_features", "hidden", "subgraph_layers", "global_layers", "global_width", "heads",
@@ -58,6 +76,11 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.mask_ratio must be in [0, 1], got {self.mask_ratio}")
         if self.node_loss_weight < 0.0:
             raise ValueError(f"ModelConfig.node_loss_weight must be >= 0, got {self.node_loss_weight}")
+
+    @classmethod
+    def paper(cls, **changes: Any) -> ModelConfig:
+        """The paper's model exactly: the decoder reads only the global-graph output, no constant-velocity prior."""
+        return cls(**{"target_skip": False, "cv_residual": False, **changes})
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable dict."""
@@ -100,7 +123,8 @@ class VectorNet(nn.Module):
             config.hidden + ID_FEATURES, config.global_width, config.global_layers, config.heads,
             config.scaled_attention,
         )
-        self.decoder = TrajectoryDecoder(config.global_width, config.decoder_hidden, config.future_steps, config.modes)
+        decoder_in = config.global_width + (config.hidden if config.target_skip else 0)
+        self.decoder = TrajectoryDecoder(decoder_in, config.decoder_hidden, config.future_steps, config.modes)
         self.node_head = (
             NodeCompletionHead(config.global_width, config.hidden, config.hidden) if config.node_completion else None
         )
@@ -132,7 +156,14 @@ class VectorNet(nn.Module):
             queries = QueryLayout.of_rows(rows, batch.polyline_scene, num_scenes)
         nodes = torch.cat([polylines, identifier_embedding(batch.polyline_id_xy)], dim=1)
         out, weights = self.global_graph(nodes, layout, queries)
-        trajectories, log_scale, mode_logits = self.decoder(out[:num_scenes])
+        target_features = out[:num_scenes]
+        if self.config.target_skip:
+            target_features = torch.cat([target_features, polylines.index_select(0, batch.target_polyline)], dim=1)
+        trajectories, log_scale, mode_logits = self.decoder(target_features)
+        if self.config.cv_residual:
+            trajectories = trajectories + constant_velocity(
+                batch.history, batch.history_valid, self.config.future_steps, self.config.hz
+            ).unsqueeze(1)
         attention = weights[:num_scenes].reshape(-1).index_select(0, layout.flat)
         node_pred = None
         if masked_rows is not None and self.node_head is not None:

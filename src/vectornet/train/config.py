@@ -70,6 +70,7 @@ class TrainConfig:
         weight_decay: Adam weight decay.
         grad_clip: clip the gradient norm to this value; None disables clipping.
         alpha: weight of the node-completion loss (paper eq. 5).
+        nll_beta: β of the β-NLL trajectory loss; 0 is the paper's plain Gaussian NLL.
         seed: seed of the model initialisation, the data order and the node-completion masks.
         device: "auto" (CUDA when available), "cpu" or "cuda".
         prefetch: gather the next batch in a background thread while the current one trains.
@@ -88,6 +89,7 @@ class TrainConfig:
     weight_decay: float = 0.0
     grad_clip: float | None = None
     alpha: float = 1.0
+    nll_beta: float = 0.0
     seed: int = 0
     device: DeviceName = "auto"
     prefetch: bool = True

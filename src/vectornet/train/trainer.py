@@ -220,7 +220,7 @@ def train(
                         gen = torch.Generator().manual_seed(step_seed(tc.seed, epoch, step, ctx.rank))
                         mask = model.sample_node_mask(batch, gen).to(device)
                     batch = batch.to(device)
-                    loss = vectornet_loss(ddp(batch, mask), batch, alpha=tc.alpha)
+                    loss = vectornet_loss(ddp(batch, mask), batch, alpha=tc.alpha, nll_beta=tc.nll_beta)
                     optimizer.zero_grad(set_to_none=True)
                     torch.autograd.backward(loss.total)
                     if tc.grad_clip is not None:

@@ -1,0 +1,4 @@
+# The paper's exact model: vectornet train --config src/vectornet/configs/paper.yaml ...
+model:
+  target_skip: false
+  cv_residual: false
