@@ -86,3 +86,9 @@ def test_parse_override_yaml_scalars() -> None:
     assert load_config(None, ["train.lr=1e-3", "model.mask_ratio=2e-1"]).train.lr == 1e-3
     assert parse_override("train.prefetch=false") == ("train", "prefetch", False)
     assert parse_override("data.train=caches/a b") == ("data", "train", "caches/a b")
+
+
+def test_shipped_configs_give_the_default_and_the_papers_model() -> None:
+    paper = Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs" / "paper.yaml"
+    assert load_config().model_config() == ModelConfig()
+    assert load_config(paper).model_config() == ModelConfig.paper()
