@@ -25,16 +25,16 @@ def report_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_report_files(report_dir: Path) -> None:
     results = report_dir / "results"
-    for name in ("synthetic/baselines.json", "synthetic/ablations.json", "flops.json", "curves_synthetic.png"):
+    for name in ("synthetic-baselines.json", "synthetic-ablations.json", "flops.json", "curves_synthetic.png"):
         assert (results / name).is_file(), name
-    baselines = json.loads((results / "synthetic/baselines.json").read_text())
+    baselines = json.loads((results / "synthetic-baselines.json").read_text())
     assert set(baselines["methods"]) >= {"Constant Velocity (last step)", "Constant Velocity (mean over the last 1 s)",
                                          "Nearest Neighbor K=1", "Nearest Neighbor K=6", "LSTM ED", "R18-k3-c1-r100"}
     assert "minADE@6" in baselines["methods"]["Nearest Neighbor K=6"]
     prov = baselines["provenance"]
     assert prov["command"].startswith("vectornet experiment report") and prov["schedule"]["epochs"] == 1
     assert prov["val_samples"] == 4 and "cores" in prov["hardware"]
-    ablations = json.loads((results / "synthetic/ablations.json").read_text())
+    ablations = json.loads((results / "synthetic-ablations.json").read_text())
     assert len(ablations["cells"]) == 9 and {c["train_samples"] for c in ablations["cells"]} == {8}
 
 

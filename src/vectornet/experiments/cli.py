@@ -103,13 +103,13 @@ def add_experiment_parser(subparsers: Any) -> None:
     p = add("baselines", "constant velocity, nearest neighbour, LSTM ED, rasterized ConvNet", _BASELINES_EXAMPLES)
     _common(p, epochs=CPU_EPOCHS)
     p.add_argument("--dataset", default="argoverse1", choices=DATASETS)
-    p.add_argument("--output", type=Path, default=DEFAULT_RESULTS, help="results folder (<dataset>/baselines.json)")
+    p.add_argument("--output", type=Path, default=DEFAULT_RESULTS, help="results folder (<dataset>-baselines.json)")
     _convnet_args(p, "custom")
 
     p = add("ablations", "VectorNet context / node completion / depth / width (Tables 2, 3)", _ABLATIONS_EXAMPLES)
     _common(p, epochs=CPU_EPOCHS)
     p.add_argument("--dataset", default="argoverse1", choices=DATASETS)
-    p.add_argument("--output", type=Path, default=DEFAULT_RESULTS, help="results folder (<dataset>/ablations.json)")
+    p.add_argument("--output", type=Path, default=DEFAULT_RESULTS, help="results folder (<dataset>-ablations.json)")
 
     p = add("flops", "FLOPs and parameters of VectorNet and the ResNet-18 variants (Table 4)", _FLOPS_EXAMPLES)
     _common(p, epochs=CPU_EPOCHS)

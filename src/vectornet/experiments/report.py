@@ -1,6 +1,6 @@
 """One command from data to ``docs/results.md``: baselines, ablations, FLOPs, curves, findings.
 
-Results are JSON under the results folder (``<dataset>/baselines.json``, ``<dataset>/ablations.json``,
+Results are JSON under the results folder (``<dataset>-baselines.json``, ``<dataset>-ablations.json``,
 ``flops.json``), each with the command, data, protocol, schedule and hardware that produced it; the markdown
 report and the PNG training curves are rendered from those files only, so ``--reuse`` can re-render or
 fill in missing experiments (for example after ``benchmarks/gpu.sh``) without rerunning the others. The
@@ -43,6 +43,11 @@ logger = logging.getLogger(__name__)
 
 BASELINES_JSON: Final = "baselines.json"
 ABLATIONS_JSON: Final = "ablations.json"
+
+
+def results_path(results_dir: Path, dataset: str, name: str) -> Path:
+    """Where the ``name`` results of ``dataset`` live: ``<results>/<dataset>-<name>``."""
+    return results_dir / f"{dataset}-{name}"
 FLOPS_JSON: Final = "flops.json"
 STRONG_GAIN: Final = 0.10  # "helps a lot": at least a 10% lower DE@3s
 
@@ -134,24 +139,24 @@ def _stores(setup: ExperimentSetup, dataset: str) -> tuple[Any, Any]:
 
 
 def run_dataset_baselines(setup: ExperimentSetup, dataset: str) -> dict[str, Any]:
-    """Run the baselines on ``dataset`` and write ``<results>/<dataset>/baselines.json``."""
+    """Run the baselines on ``dataset`` and write ``<results>/<dataset>-baselines.json``."""
     train, val = _stores(setup, dataset)
     t0 = time.perf_counter()
     out = run_baselines(train, val, setup.schedule, setup.work_dir / "runs" / dataset / "baselines",
                         dataset=dataset, cells=setup.convnet_cells)
     out["provenance"] = _provenance(setup, dataset, train, val, time.perf_counter() - t0)
-    write_json(setup.results_dir / dataset / BASELINES_JSON, out)
+    write_json(results_path(setup.results_dir, dataset, BASELINES_JSON), out)
     return out
 
 
 def run_dataset_ablations(setup: ExperimentSetup, dataset: str, cells: list[AblationCell] | None = None
                           ) -> dict[str, Any]:
-    """Run the VectorNet ablations on ``dataset`` and write ``<results>/<dataset>/ablations.json``."""
+    """Run the VectorNet ablations on ``dataset`` and write ``<results>/<dataset>-ablations.json``."""
     train, val = _stores(setup, dataset)
     t0 = time.perf_counter()
     out = run_ablations(train, val, setup.schedule, setup.work_dir / "runs" / dataset / "ablations", cells=cells)
     out["provenance"] = _provenance(setup, dataset, train, val, time.perf_counter() - t0)
-    write_json(setup.results_dir / dataset / ABLATIONS_JSON, out)
+    write_json(results_path(setup.results_dir, dataset, ABLATIONS_JSON), out)
     return out
 
 
@@ -170,7 +175,7 @@ def load_results(results_dir: Path, datasets: Sequence[str]) -> tuple[dict[str, 
     for d in datasets:
         entry = {}
         for key, name in (("baselines", BASELINES_JSON), ("ablations", ABLATIONS_JSON)):
-            path = results_dir / d / name
+            path = results_path(results_dir, d, name)
             if path.is_file():
                 entry[key] = read_json(path)
         results[d] = entry
@@ -415,9 +420,9 @@ def run_report(setup: ExperimentSetup, doc_path: Path, datasets: Sequence[str], 
     """
     if not render_only:
         for d in datasets:
-            if not (reuse and (setup.results_dir / d / BASELINES_JSON).is_file()):
+            if not (reuse and results_path(setup.results_dir, d, BASELINES_JSON).is_file()):
                 run_dataset_baselines(setup, d)
-            if not (reuse and (setup.results_dir / d / ABLATIONS_JSON).is_file()):
+            if not (reuse and results_path(setup.results_dir, d, ABLATIONS_JSON).is_file()):
                 run_dataset_ablations(setup, d)
         if not (reuse and (setup.results_dir / FLOPS_JSON).is_file()):
             run_flops(setup)
