@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 import torch
@@ -193,3 +194,22 @@ def test_paper_config_is_the_papers_decoder() -> None:
     paper = ModelConfig.paper()
     assert not paper.target_skip and not paper.cv_residual
     assert ModelConfig.paper(hidden=128).hidden == 128
+
+
+@pytest.mark.usefixtures("single_thread")
+def test_tiny_model_overfits_real_argoverse1_samples(shared_data: Path) -> None:
+    from vectornet.data.tables import TableSource
+    from vectornet.errors import ScenarioError
+    from vectornet.vectorize.config import VectorizeConfig
+    from vectornet.vectorize.vectorize import vectorize_scenario
+
+    source = TableSource(shared_data / "argoverse1" / "val")
+    scenes = [s for s in source.load(source.keys()[:4]) if not isinstance(s, ScenarioError)]
+    batch = collate([x for s in scenes for x in vectorize_scenario(s, VectorizeConfig(map_radius_m=30.0))])
+    assert batch.num_scenes == 4
+    torch.manual_seed(0)
+    # The paper's decoder, so the fit owes nothing to the constant-velocity prior.
+    losses, ades = train(VectorNet(ModelConfig.paper(hidden=32, global_width=32, decoder_hidden=64)), batch,
+                         steps=300, lr=1e-2)
+    assert min(ades[-30:]) < ades[0] / 10
+    assert min(losses[-30:]) < losses[0] / 50
