@@ -64,9 +64,9 @@ def train_step(model: VectorNet, batch: Batch, generator: torch.Generator) -> Ca
     return step
 
 
-def inference_step(model: VectorNet, batch: Batch) -> Callable[[], object]:
+def inference_step(model: VectorNet, batch: Batch, bf16: bool = False) -> Callable[[], object]:
     def step() -> object:
-        with torch.inference_mode():
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             return model(batch)
 
     return step
@@ -98,6 +98,10 @@ def measure(args: argparse.Namespace, threads: int, batch: Batch, single: Batch)
     model.eval()
     infer_s = median_seconds(inference_step(model, batch), args.repeats, args.inner * 4, args.warmup)
     latency_s = median_seconds(inference_step(model, single), args.repeats, args.inner * 20, args.warmup * 10)
+    # `vectornet evaluate/predict --precision bf16`: the same model under bfloat16 autocast.
+    infer_bf16_s = median_seconds(inference_step(model, batch, bf16=True), args.repeats, args.inner * 4, args.warmup)
+    latency_bf16_s = median_seconds(inference_step(model, single, bf16=True), args.repeats, args.inner * 20,
+                                    args.warmup * 10)
     flops = flops_per_target(model, batch)
     peak = matmul_gflops(args.matmul_size, args.repeats)
     infer_gflops = flops * batch.num_scenes / infer_s / 1e9
@@ -105,6 +109,8 @@ def measure(args: argparse.Namespace, threads: int, batch: Batch, single: Batch)
         "train_targets_per_s": batch.num_scenes / train_s,
         "inference_targets_per_s": batch.num_scenes / infer_s,
         "batch1_latency_ms": latency_s * 1e3,
+        "inference_bf16_targets_per_s": batch.num_scenes / infer_bf16_s,
+        "batch1_latency_bf16_ms": latency_bf16_s * 1e3,
         "inference_gflops_per_s": infer_gflops,
         "machine_matmul_gflops_per_s": peak,
         "inference_fraction_of_matmul_peak": infer_gflops / peak,
@@ -172,13 +178,14 @@ def markdown(result: dict[str, Any]) -> str:
         speedup = ref / ours if key == "batch1_latency_ms" else ours / ref
         lines.append(f"| {label} | {fmt.format(ours)} | {ref:g} | {GOAL[key]:g} | {speedup:.1f}x |")
     setup = result["setup"]
-    lines += ["", "| threads | train targets/s | inference targets/s | batch-1 ms | inference % of matmul peak |",
-              "|---|---|---|---|---|"]
+    lines += ["", "| threads | train targets/s | inference targets/s | batch-1 ms | inference % of matmul peak "
+              "| bf16 inference targets/s | bf16 batch-1 ms |", "|---|---|---|---|---|---|---|"]
     for threads, r in result["by_threads"].items():
         lines.append(
             f"| {threads} | {r['train_targets_per_s']:.0f} | {r['inference_targets_per_s']:.0f} | "
             f"{r['batch1_latency_ms']:.3f} | {100 * r['inference_fraction_of_matmul_peak']:.1f}% "
-            f"(of {r['machine_matmul_gflops_per_s']:.1f} GFLOP/s) |"
+            f"(of {r['machine_matmul_gflops_per_s']:.1f} GFLOP/s) | {r['inference_bf16_targets_per_s']:.0f} | "
+            f"{r['batch1_latency_bf16_ms']:.3f} |"
         )
     lines += [
         "",

@@ -79,6 +79,11 @@ def _add_model_args(p: argparse.ArgumentParser, *, required: bool = True) -> Non
     p.add_argument("--batch-size", type=int, default=256)
 
 
+def _add_precision_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
+                   help="bf16: run the model under bfloat16 autocast (faster on CPUs with AMX / AVX-512 bf16)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     from vectornet.data.preprocess import add_preprocess_arguments
@@ -111,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("evaluate", "ADE / DE@1s,2s,3s (and @6 metrics) of a checkpoint or a baseline", _EVALUATE_EXAMPLES)
     _add_model_args(p, required=False)
+    _add_precision_arg(p)
     _add_data_args(p)
     p.add_argument("--baseline", choices=["constant_velocity"], help="also evaluate this baseline")
     p.add_argument("--output", type=Path, default=Path("evaluation"), help="metrics.json + per_scenario.csv")
@@ -118,6 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("predict", "write map-frame predictions as Parquet", _PREDICT_EXAMPLES)
     _add_model_args(p)
+    _add_precision_arg(p)
     _add_data_args(p)
     p.add_argument("--output", type=Path, default=Path("predictions.parquet"))
 
@@ -197,7 +204,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.checkpoint is not None:
         device = resolve_device(args.device, DistContext())
         model, _ = load_model(args.checkpoint, device)
-        acc = evaluate_model(model, store, batch_size=args.batch_size, device=device, hz=args.hz)
+        acc = evaluate_model(model, store, batch_size=args.batch_size, device=device, hz=args.hz,
+                             precision=args.precision)
         results["vectornet"] = headline_metrics(acc.compute())
         write_metrics(args.output, results["vectornet"], acc.rows())
     if args.baseline is not None:
@@ -218,7 +226,8 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
     device = resolve_device(args.device, DistContext())
     model, _ = load_model(args.checkpoint, device)
-    rows = write_predictions(model, _store(args), args.output, batch_size=args.batch_size, device=device)
+    rows = write_predictions(model, _store(args), args.output, batch_size=args.batch_size, device=device,
+                             precision=args.precision)
     logger.info("wrote %d rows to %s", rows, args.output)
     return 0
 

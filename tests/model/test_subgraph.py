@@ -33,10 +33,16 @@ def test_shapes_and_matches_literal_equations(make_batch: Callable[..., Batch]) 
     torch.testing.assert_close(out, reference_subgraph(model, batch.vectors, batch.vector_polyline))
 
 
-def test_max_pool_ignores_other_polylines_and_padding() -> None:
-    features = torch.tensor([[1.0, -5.0], [3.0, -7.0], [-2.0, -1.0]])
-    pooled = max_pool(features, torch.tensor([0, 0, 1]), 3)
+@pytest.mark.parametrize("grad", [False, True])
+def test_max_pool_ignores_other_polylines_and_padding(grad: bool) -> None:
+    features = torch.tensor([[1.0, -5.0], [-2.0, -1.0], [3.0, -7.0]], requires_grad=grad)
+    # Unsorted on purpose: pooling must not rely on the batch order.
+    pooled = max_pool(features, torch.tensor([0, 1, 0]), 3)
     torch.testing.assert_close(pooled, torch.tensor([[3.0, -5.0], [-2.0, -1.0], [0.0, 0.0]]))
+    if grad:
+        pooled.sum().backward()
+        assert features.grad is not None
+        torch.testing.assert_close(features.grad, torch.tensor([[0.0, 1.0], [1.0, 1.0], [1.0, 0.0]]))
 
 
 @pytest.mark.parametrize("extreme", [1e6, -1e6])

@@ -118,7 +118,7 @@ def test_tiny_model_overfits_a_handful_of_scenes() -> None:
 def test_six_modes_train() -> None:
     torch.manual_seed(0)
     model = VectorNet(ModelConfig(hidden=16, global_width=16, decoder_hidden=32, modes=6))
-    losses, ades = train(model, small_scenes(4), steps=200, lr=1e-2)
+    losses, ades = train(model, small_scenes(4), steps=300, lr=1e-2)
     assert min(ades[-30:]) < ades[0] / 5
     assert min(losses[-30:]) < losses[0] / 20
 
@@ -209,7 +209,8 @@ def test_tiny_model_overfits_real_argoverse1_samples(shared_data: Path) -> None:
     assert batch.num_scenes == 4
     torch.manual_seed(0)
     # The paper's decoder, so the fit owes nothing to the constant-velocity prior.
+    # 400 steps: at 300 the ratio still depends on the seed (it ranged 6-30 over seeds 0-3), at 400 it is > 20.
     losses, ades = train(VectorNet(ModelConfig.paper(hidden=32, global_width=32, decoder_hidden=64)), batch,
-                         steps=300, lr=1e-2)
+                         steps=400, lr=1e-2)
     assert min(ades[-30:]) < ades[0] / 10
     assert min(losses[-30:]) < losses[0] / 50

@@ -30,7 +30,14 @@ def test_default_yaml_lists_every_field() -> None:
     d = default_config_dict()
     assert set(d["data"]) == {f.name for f in fields(DataConfig)}
     assert set(d["train"]) == {f.name for f in fields(TrainConfig)}
-    assert set(d["model"]) == {f.name for f in fields(ModelConfig)} - {"in_features"}
+    assert set(d["model"]) == {f.name for f in fields(ModelConfig)} - {"in_features", "hz"}
+
+
+def test_model_hz_is_the_data_hz() -> None:
+    assert load_config(None, ["data.hz=2"]).model_config().hz == 2.0
+    assert load_config(None, ["data.hz=2", "model.hz=2"]).model_config().hz == 2.0
+    with pytest.raises(ConfigError, match=r"data\.hz"):
+        load_config(None, ["data.hz=2", "model.hz=10"]).model_config()
 
 
 def test_file_then_set_overrides(tmp_path: Path) -> None:

@@ -56,6 +56,17 @@ def test_headline_keys(tiny_stores: Stores, modes: int, keys: set[str]) -> None:
     assert all(np.isfinite(v) and v >= 0 for v in metrics.values())
 
 
+def test_bf16_precision_is_close_to_fp32_and_bad_precision_is_rejected(tiny_stores: Stores) -> None:
+    model = _model()
+    fp32 = evaluate_model(model, tiny_stores[1], batch_size=5).compute()
+    bf16 = evaluate_model(model, tiny_stores[1], batch_size=5, precision="bf16").compute()
+    assert fp32["samples"] == bf16["samples"]
+    # bfloat16 keeps 8 bits of mantissa: a relative error of ~0.4 % on each matmul.
+    assert bf16["DE@3s"] == pytest.approx(fp32["DE@3s"], rel=0.03)
+    with pytest.raises(ValueError, match="precision"):
+        evaluate_model(model, tiny_stores[1], precision="fp8")
+
+
 def test_constant_velocity_on_the_same_samples(tiny_stores: Stores) -> None:
     metrics = evaluate_constant_velocity(tiny_stores[1]).compute()
     assert metrics["samples"] == len(tiny_stores[1]) and metrics["DE@3s"] >= metrics["DE@1s"] >= 0
@@ -110,11 +121,14 @@ def test_predictions_are_in_the_map_frame(tmp_path: Path, tiny_stores: Stores) -
         assert (got.scale > 0).all()
 
 
-def test_predict_command(tmp_path: Path, cache_dir: Path, checkpoint: Path) -> None:
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_predict_command(tmp_path: Path, cache_dir: Path, checkpoint: Path, precision: str) -> None:
     out = tmp_path / "p.parquet"
     assert main(["-q", "predict", "--checkpoint", str(checkpoint), "--data", str(cache_dir), "--output",
-                 str(out)]) == 0
-    assert pq.read_table(out).num_rows > 0
+                 str(out), "--precision", precision]) == 0
+    table = pq.read_table(out)
+    assert table.num_rows > 0
+    assert all(np.isfinite(np.asarray(table.column(name).to_pylist(), dtype=float)).all() for name in ("x", "y"))
 
 
 def test_format_table() -> None:

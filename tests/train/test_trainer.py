@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from vectornet.errors import CheckpointError
+from vectornet.train.checkpoint import load_model
 from vectornet.train.config import RunConfig
 from vectornet.train.data import epoch_permutation, rank_steps
-from vectornet.train.trainer import BEST, LAST, METRICS_CSV, train
+from vectornet.train.trainer import BEST, LAST, METRICS_CSV, TRAINED_WEIGHTS, train
 
 Stores = tuple[Any, Any]
 MakeConfig = Callable[..., RunConfig]
@@ -33,16 +34,23 @@ def _csv(path: Path) -> list[dict[str, str]]:
         return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(f)]
 
 
-def test_resume_equals_uninterrupted(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
+@pytest.mark.parametrize("ema_decay", [0.0, 0.9])
+def test_resume_equals_uninterrupted(
+    tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig, ema_decay: float
+) -> None:
     train_store, val_store = tiny_stores
-    train(make_config(epochs=2), tmp_path / "straight", train_store=train_store, val_store=val_store)
-    train(make_config(epochs=1), tmp_path / "resumed", train_store=train_store, val_store=val_store)
+    kw = {"ema_decay": ema_decay, "mirror_prob": 0.5}
+    train(make_config(epochs=2, **kw), tmp_path / "straight", train_store=train_store, val_store=val_store)
+    train(make_config(epochs=1, **kw), tmp_path / "resumed", train_store=train_store, val_store=val_store)
     first = torch.load(tmp_path / "resumed" / LAST, weights_only=True)
     assert first["epoch"] == 1
-    train(make_config(epochs=2), tmp_path / "resumed", train_store=train_store, val_store=val_store, resume=True)
+    train(make_config(epochs=2, **kw), tmp_path / "resumed", train_store=train_store, val_store=val_store, resume=True)
     straight = torch.load(tmp_path / "straight" / LAST, weights_only=True)
     resumed = torch.load(tmp_path / "resumed" / LAST, weights_only=True)
     _assert_same(straight["model"], resumed["model"])
+    assert (TRAINED_WEIGHTS in straight) == (ema_decay > 0)
+    if ema_decay > 0:
+        _assert_same(straight[TRAINED_WEIGHTS], resumed[TRAINED_WEIGHTS])
     assert straight["optimizer"]["param_groups"][0]["lr"] == resumed["optimizer"]["param_groups"][0]["lr"]
     assert straight["best_metric"] == resumed["best_metric"]
     assert _csv(tmp_path / "straight" / METRICS_CSV) == _csv(tmp_path / "resumed" / METRICS_CSV)
@@ -55,6 +63,28 @@ def test_same_seed_same_weights(tmp_path: Path, tiny_stores: Stores, make_config
     _assert_same(_weights(tmp_path / "a" / LAST), _weights(tmp_path / "b" / LAST))
     c = _weights(tmp_path / "c" / LAST)
     assert any(not torch.equal(v, c[k]) for k, v in _weights(tmp_path / "a" / LAST).items())
+
+
+def test_mirror_augmentation_is_seeded_and_active(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
+    train_store, _ = tiny_stores
+    for name, prob in (("a", 0.5), ("b", 0.5), ("plain", 0.0)):
+        train(make_config(epochs=1, mirror_prob=prob), tmp_path / name, train_store=train_store)
+    _assert_same(_weights(tmp_path / "a" / LAST), _weights(tmp_path / "b" / LAST))
+    plain = _weights(tmp_path / "plain" / LAST)
+    assert any(not torch.equal(v, plain[k]) for k, v in _weights(tmp_path / "a" / LAST).items())
+
+
+def test_weight_average_is_what_is_validated_and_loaded(
+    tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig
+) -> None:
+    train_store, val_store = tiny_stores
+    result = train(make_config(epochs=1, ema_decay=0.9), tmp_path, train_store=train_store, val_store=val_store)
+    state = torch.load(tmp_path / LAST, weights_only=True)
+    averaged, trained = state["model"], state[TRAINED_WEIGHTS]
+    assert any(not torch.equal(averaged[k], trained[k]) for k in averaged)
+    _assert_same(averaged, result.model.state_dict())
+    loaded, _ = load_model(tmp_path / LAST)
+    _assert_same(averaged, loaded.state_dict())
 
 
 def test_run_outputs(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:

@@ -7,7 +7,7 @@ data:
   synthetic_val: 0
   synthetic_seed: 0
   targets: all           # in-memory vectorization: every moving vehicle is a target
-  hz: 10.0
+  hz: 10.0               # sampling rate: the DE@ts metrics and the model's constant-velocity prior
 model:
   hidden: 64
   subgraph_layers: 3
@@ -23,7 +23,8 @@ model:
   node_loss_weight: 1.0
   target_skip: true      # beyond the paper: the decoder also reads the target's own polyline feature
   cv_residual: true      # beyond the paper: predict a correction to constant velocity
-  hz: 10.0               # sampling rate, for the constant-velocity prior
+  history_skip: false    # beyond the paper: the decoder also reads the target's last 10 step velocities
+  attention_logit_scale: null  # a number: learnable multiplier of the attention logits, initialised at it
 train:
   epochs: 25
   batch_size: 64
@@ -35,6 +36,8 @@ train:
   grad_clip: null
   alpha: 1.0
   nll_beta: 0.0         # 0: the paper's Gaussian NLL; 0.5: beta-NLL
+  mirror_prob: 0.0      # beyond the paper: mirror a training scene left-right with this probability
+  ema_decay: 0.0        # beyond the paper: evaluate a moving average of the weights (e.g. 0.999); 0: off
   seed: 0
   device: auto
   prefetch: true

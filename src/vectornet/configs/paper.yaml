@@ -2,3 +2,5 @@
 model:
   target_skip: false
   cv_residual: false
+  history_skip: false
+  attention_logit_scale: null

@@ -74,6 +74,8 @@ def _common(p: argparse.ArgumentParser, *, epochs: int, max_train: int | None = 
                    help="validate on a seeded random subset of this many samples (default: all)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch intra-op threads (default: torch's own; on a shared or small CPU 1 is often fastest)")
     p.add_argument("--waymo-windows", type=int, nargs="+", default=list(WAYMO_WINDOWS),
                    help="current steps of the Waymo windows (11 history steps ending there, 30 future steps)")
     p.add_argument("--synthetic-scenes", type=int, nargs=2, default=[40, 12], metavar=("TRAIN", "VAL"),
@@ -149,6 +151,10 @@ def run_experiment(args: argparse.Namespace, argv: Sequence[str] | None = None) 
     command = "vectornet " + shlex.join(words[words.index("experiment"):] if "experiment" in words else
                                         ["experiment", *words])
     name = args.experiment
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
     if name == "report":
         setup = _setup(args, args.results_dir, command)
         report.run_report(setup, args.output, args.datasets, reuse=args.reuse, render_only=args.render_only)

@@ -67,8 +67,9 @@ def dataset_spec(name: str, *, windows: tuple[int, ...] = WAYMO_WINDOWS, synthet
         return DatasetSpec(
             name,
             "Argoverse 1: 2 s history (20 steps), 3 s future (30 steps), lane centerlines; train on every vehicle "
-            "observed over all 50 steps (targets=all), validate on the focal agent (the benchmark's target)",
-            (VectorizeConfig(targets="all"),),
+            f"observed over all 50 steps that moves >= {MOVING_M:g} m (targets=all, the README's training set), "
+            "validate on the focal agent (the benchmark's target)",
+            (VectorizeConfig(targets="all", target_min_motion_m=MOVING_M),),
             (VectorizeConfig(targets="focal"),),
         )
     if name == "waymo":

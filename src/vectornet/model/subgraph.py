@@ -45,7 +45,10 @@ class _MaxPool(torch.autograd.Function):
         ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor
     ) -> tuple[torch.Tensor, None, None]:
         nodes, vector_polyline, out = ctx.saved_tensors  # type: ignore[attr-defined]
-        attains = nodes == out.index_select(0, vector_polyline)
+        # The comparison is written as floats into the gathered maxima: multiplying by a bool mask instead
+        # promotes it element by element, which made this backward 2.5x slower.
+        attains = out.index_select(0, vector_polyline)
+        torch.eq(nodes, attains, out=attains)
         return grad.index_select(0, vector_polyline).mul_(attains), None, None
 
 
@@ -83,9 +86,9 @@ class SubgraphLayer(nn.Module):
             z = self.linear(h)
         else:
             per_polyline = torch.addmm(bias, pooled, weight[:, self.node_width :].t())
-            # One GEMM with beta=1 adds the node half to the gathered polyline half (no separate add pass). Not the
-            # in-place addmm_, which FlopCounterMode does not count.
-            z = torch.addmm(per_polyline.index_select(0, vector_polyline), h, weight[:, : self.node_width].t())
+            # A plain GEMM then an in-place add of the gathered polyline half: addmm with the gathered tensor as
+            # its input copies it into the output first and was measured 5-7% slower per step.
+            z = torch.mm(h, weight[:, : self.node_width].t()).add_(per_polyline.index_select(0, vector_polyline))
         # In-place ReLU is safe: layer_norm saves its input and statistics for backward, not its output.
         out = F.layer_norm(z, self.norm.normalized_shape, self.norm.weight, self.norm.bias, self.norm.eps).relu_()
         return out, max_pool(out, vector_polyline, num_polylines)

@@ -23,6 +23,7 @@ from vectornet.baselines.constant_velocity import constant_velocity
 from vectornet.data.sample import Batch
 from vectornet.model.decoder import TrajectoryDecoder
 from vectornet.model.global_graph import ID_FEATURES, GlobalGraph, QueryLayout, SceneLayout, identifier_embedding
+from vectornet.model.kinematics import KINEMATIC_FEATURES, recent_velocities
 from vectornet.model.node_completion import NodeCompletionHead, sample_node_mask
 from vectornet.model.subgraph import PolylineSubgraph
 from vectornet.vectorize.features import NUM_FEATURES
@@ -42,6 +43,8 @@ class ModelConfig:
     * ``cv_residual``: the decoded trajectory is a correction added to the constant-velocity extrapolation of the
       target's history (mean velocity of the last second, ``hz`` steps), so training starts from the classic
       baseline instead of from zero.
+    * ``history_skip``: the decoder also reads the target's last ten step velocities
+      (:mod:`vectornet.model.kinematics`), the speed trend a max-pooled polyline encodes least directly.
 
     :meth:`paper` returns the paper's model exactly (both off).
     """
@@ -61,6 +64,8 @@ class ModelConfig:
     node_loss_weight: float = 1.0
     target_skip: bool = True
     cv_residual: bool = True
+    history_skip: bool = False
+    attention_logit_scale: float | None = None
     hz: float = 10.0
 
     def __post_init__(self) -> None:
@@ -76,11 +81,14 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.mask_ratio must be in [0, 1], got {self.mask_ratio}")
         if self.node_loss_weight < 0.0:
             raise ValueError(f"ModelConfig.node_loss_weight must be >= 0, got {self.node_loss_weight}")
+        if self.attention_logit_scale is not None and not self.attention_logit_scale > 0.0:
+            raise ValueError(f"ModelConfig.attention_logit_scale must be > 0 or None, got {self.attention_logit_scale}")
 
     @classmethod
     def paper(cls, **changes: Any) -> ModelConfig:
         """The paper's model exactly: the decoder reads only the global-graph output, no constant-velocity prior."""
-        return cls(**{"target_skip": False, "cv_residual": False, **changes})
+        paper = {"target_skip": False, "cv_residual": False, "history_skip": False, "attention_logit_scale": None}
+        return cls(**{**paper, **changes})
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable dict."""
@@ -121,9 +129,10 @@ class VectorNet(nn.Module):
         self.subgraph = PolylineSubgraph(config.in_features, config.hidden, config.subgraph_layers)
         self.global_graph = GlobalGraph(
             config.hidden + ID_FEATURES, config.global_width, config.global_layers, config.heads,
-            config.scaled_attention,
+            config.scaled_attention, config.attention_logit_scale,
         )
-        decoder_in = config.global_width + (config.hidden if config.target_skip else 0)
+        decoder_in = (config.global_width + (config.hidden if config.target_skip else 0)
+                      + (KINEMATIC_FEATURES if config.history_skip else 0))
         self.decoder = TrajectoryDecoder(decoder_in, config.decoder_hidden, config.future_steps, config.modes)
         self.node_head = (
             NodeCompletionHead(config.global_width, config.hidden, config.hidden) if config.node_completion else None
@@ -159,6 +168,9 @@ class VectorNet(nn.Module):
         target_features = out[:num_scenes]
         if self.config.target_skip:
             target_features = torch.cat([target_features, polylines.index_select(0, batch.target_polyline)], dim=1)
+        if self.config.history_skip:
+            kinematics = recent_velocities(batch.history, batch.history_valid, self.config.hz)
+            target_features = torch.cat([target_features, kinematics.to(target_features.dtype)], dim=1)
         trajectories, log_scale, mode_logits = self.decoder(target_features)
         if self.config.cv_residual:
             trajectories = trajectories + constant_velocity(

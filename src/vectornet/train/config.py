@@ -71,6 +71,10 @@ class TrainConfig:
         grad_clip: clip the gradient norm to this value; None disables clipping.
         alpha: weight of the node-completion loss (paper eq. 5).
         nll_beta: β of the β-NLL trajectory loss; 0 is the paper's plain Gaussian NLL.
+        mirror_prob: probability that a training scene is mirrored left-right in its target frame
+            (:mod:`vectornet.data.augment`, beyond the paper); 0 disables the augmentation.
+        ema_decay: beyond the paper: validate, checkpoint and evaluate an exponential moving average of the
+            weights with this decay per step (warmed up as ``min(decay, (1 + n) / (10 + n))``); 0 disables it.
         seed: seed of the model initialisation, the data order and the node-completion masks.
         device: "auto" (CUDA when available), "cpu" or "cuda".
         prefetch: gather the next batch in a background thread while the current one trains.
@@ -90,6 +94,8 @@ class TrainConfig:
     grad_clip: float | None = None
     alpha: float = 1.0
     nll_beta: float = 0.0
+    mirror_prob: float = 0.0
+    ema_decay: float = 0.0
     seed: int = 0
     device: DeviceName = "auto"
     prefetch: bool = True
@@ -97,6 +103,12 @@ class TrainConfig:
     progress: bool = True
     max_minutes: float | None = None
     num_threads: int | None = None
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.mirror_prob <= 1.0:
+            raise ConfigError(f"train.mirror_prob must be in [0, 1], got {self.mirror_prob}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ConfigError(f"train.ema_decay must be in [0, 1), got {self.ema_decay}")
 
 
 @dataclass(frozen=True)
@@ -108,10 +120,17 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def model_config(self) -> Any:
-        """The :class:`vectornet.model.vectornet.ModelConfig` of this run."""
+        """The :class:`vectornet.model.vectornet.ModelConfig` of this run.
+
+        The model's sampling rate (its constant-velocity prior) is the data's ``hz``: one fact, one setting.
+        """
         from vectornet.model.vectornet import ModelConfig
 
-        return ModelConfig.from_dict(dict(self.model))
+        model = dict(self.model)
+        if "hz" in model and float(model["hz"]) != float(self.data.hz):
+            raise ConfigError(f"model.hz={model['hz']} contradicts data.hz={self.data.hz}; set data.hz only")
+        model["hz"] = float(self.data.hz)
+        return ModelConfig.from_dict(model)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain, YAML/JSON-serialisable dict with the three sections."""

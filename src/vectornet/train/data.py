@@ -100,6 +100,11 @@ def step_seed(seed: int, epoch: int, step: int, rank: int) -> int:
     return _seed_int(seed, epoch, step, rank)
 
 
+def augment_seed(seed: int, epoch: int, step: int, rank: int) -> int:
+    """Seed of one step's augmentation generator, a stream independent of the node-completion mask's."""
+    return _seed_int(seed, epoch, step, rank, 1)
+
+
 def rank_steps(order: I64, batch_size: int, rank: int, world_size: int) -> list[I64]:
     """The share of one rank in every global batch of ``order``: a disjoint, deterministic slice.
 

@@ -18,6 +18,10 @@ import torch
 from vectornet.data.sample import Batch, to_map_frame
 
 HEADLINE_KEYS: Final = ("ADE", "DE@1s", "DE@2s", "DE@3s")
+# Inference precisions: "bf16" runs the model under torch.autocast (matmuls in bfloat16, reductions and the
+# outputs in float32); on CPUs with AMX/AVX-512 bf16 it is ~1.5x faster, and on Argoverse 1 val it moved DE@3s by
+# 5 mm (docs/training.md). Training always runs in float32.
+PRECISIONS: Final = ("fp32", "bf16")
 MULTIMODAL_KEYS: Final = ("minADE@6", "minFDE@6", "MR@6")
 CONSTANT_VELOCITY: Final = "constant_velocity"
 
@@ -37,13 +41,17 @@ def predict_batches(
     batch_size: int,
     device: torch.device,
     indices: npt.NDArray[np.int64] | None = None,
+    precision: str = "fp32",
 ) -> Iterator[tuple[Batch, Any]]:
-    """Run ``model`` in eval mode over the store; yields (CPU batch, CPU prediction) pairs."""
+    """Run ``model`` in eval mode over the store; yields (CPU batch, CPU float32 prediction) pairs."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     was_training = model.training
     model.eval()
     try:
         for batch in iter_batches(store, batch_size, indices):
-            pred = model(batch.to(device))
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                pred = model(batch.to(device))
             yield batch, _prediction_to_cpu(pred)
     finally:
         model.train(was_training)
@@ -53,9 +61,13 @@ def _prediction_to_cpu(pred: Any) -> Any:
     import dataclasses
 
     return dataclasses.replace(
-        pred, **{f.name: getattr(pred, f.name).cpu() for f in dataclasses.fields(pred)
+        pred, **{f.name: _float32(getattr(pred, f.name).cpu()) for f in dataclasses.fields(pred)
                  if isinstance(getattr(pred, f.name), torch.Tensor)}
     )
+
+
+def _float32(tensor: torch.Tensor) -> torch.Tensor:
+    return tensor.float() if tensor.is_floating_point() else tensor
 
 
 def mode_probabilities(mode_logits: torch.Tensor) -> torch.Tensor:
@@ -71,8 +83,9 @@ def evaluate_model(
     device: torch.device | str = "cpu",
     hz: float = 10.0,
     indices: npt.NDArray[np.int64] | None = None,
+    precision: str = "fp32",
 ) -> Any:
-    """Accumulate the model's metrics over the store (or ``indices`` of it).
+    """Accumulate the model's metrics over the store (or ``indices`` of it), at ``precision`` (:data:`PRECISIONS`).
 
     Returns:
         The filled :class:`vectornet.metrics.MetricAccumulator`.
@@ -81,7 +94,7 @@ def evaluate_model(
 
     acc = MetricAccumulator(hz=hz)
     for batch, pred in predict_batches(model, store, batch_size=batch_size, device=torch.device(device),
-                                       indices=indices):
+                                       indices=indices, precision=precision):
         acc.update(pred.trajectories, batch.future, batch.future_valid, mode_probabilities(pred.mode_logits),
                    batch.scenario_ids, batch.track_ids)
     return acc
@@ -170,9 +183,10 @@ def prediction_table(batch: Batch, pred: Any) -> pa.Table:
 
 
 def write_predictions(
-    model: torch.nn.Module, store: Any, path: Path, *, batch_size: int = 256, device: torch.device | str = "cpu"
+    model: torch.nn.Module, store: Any, path: Path, *, batch_size: int = 256, device: torch.device | str = "cpu",
+    precision: str = "fp32",
 ) -> int:
-    """Predict every sample and write the map-frame trajectories as Parquet (atomically).
+    """Predict every sample at ``precision`` and write the map-frame trajectories as Parquet (atomically).
 
     Returns:
         The number of rows written.
@@ -181,7 +195,8 @@ def write_predictions(
     tmp = path.with_name(path.name + ".tmp")
     rows = 0
     with pq.ParquetWriter(tmp, PREDICTION_SCHEMA) as writer:
-        for batch, pred in predict_batches(model, store, batch_size=batch_size, device=torch.device(device)):
+        for batch, pred in predict_batches(model, store, batch_size=batch_size, device=torch.device(device),
+                                           precision=precision):
             table = prediction_table(batch, pred)
             writer.write_table(table)
             rows += table.num_rows

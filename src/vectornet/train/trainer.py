@@ -8,6 +8,7 @@ masks of an uninterrupted one and ends with identical weights.
 
 from __future__ import annotations
 
+import copy
 import csv
 import logging
 import math
@@ -22,9 +23,10 @@ import torch
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from vectornet.data.augment import mirror_scenes, random_flips
 from vectornet.train.checkpoint import check_model_config, load_checkpoint, load_model_state, save_checkpoint
 from vectornet.train.config import RunConfig
-from vectornet.train.data import epoch_permutation, prefetch_batches, rank_steps, step_seed
+from vectornet.train.data import augment_seed, epoch_permutation, prefetch_batches, rank_steps, step_seed
 from vectornet.train.distributed import (
     DistContext,
     all_reduce_sum,
@@ -39,6 +41,9 @@ LAST: Final = "last.pt"
 BEST: Final = "best.pt"
 METRICS_CSV: Final = "metrics.csv"
 SELECTION_METRIC: Final = "DE@3s"
+# With a weight average, "model" holds the averaged weights (what was validated and what evaluate/predict load)
+# and this key the optimiser's own weights, which a resumed run continues from.
+TRAINED_WEIGHTS: Final = "trained_model"
 _POSTFIX_EVERY: Final = 10
 logger = logging.getLogger(__name__)
 
@@ -96,6 +101,28 @@ class _Logs:
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+
+
+class WeightAverage:
+    """An exponential moving average of a model's weights, updated after every optimiser step.
+
+    The decay is warmed up as ``min(decay, (1 + n) / (10 + n))`` after ``n`` updates, so the average does not
+    drag the random initialisation along through the first epoch.
+    """
+
+    def __init__(self, model: torch.nn.Module, decay: float) -> None:
+        self.model = copy.deepcopy(model).eval()
+        self.model.requires_grad_(False)
+        self.decay, self.steps = decay, 0
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        """Move the average towards ``model``'s current weights."""
+        decay = min(self.decay, (1.0 + self.steps) / (10.0 + self.steps))
+        self.steps += 1
+        mine: list[torch.Tensor] = list(self.model.parameters())
+        theirs = [p.detach() for p in model.parameters()]
+        torch._foreach_lerp_(mine, theirs, 1.0 - decay)
 
 
 def _fmt(value: float) -> str:
@@ -180,6 +207,8 @@ def train(
         model_config = config.model_config()
         torch.manual_seed(tc.seed)
         model = VectorNet(model_config).to(device)
+        average = WeightAverage(model, tc.ema_decay) if tc.ema_decay > 0.0 else None
+        evaluated = model if average is None else average.model
         optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=tc.lr_decay_every, gamma=tc.lr_decay)
         start_epoch, best = 0, math.inf
@@ -187,7 +216,10 @@ def train(
             last = out / LAST
             state = load_checkpoint(last)
             check_model_config(last, state, model_config.to_dict())
-            load_model_state(last, model, state["model"])
+            load_model_state(last, model, state.get(TRAINED_WEIGHTS, state["model"]))
+            if average is not None:
+                load_model_state(last, average.model, state["model"])
+                average.steps = int(state.get("average_steps", 0))
             optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
             start_epoch, best = int(state["epoch"]), float(state["best_metric"])
@@ -219,6 +251,9 @@ def train(
                     if model_config.node_completion:
                         gen = torch.Generator().manual_seed(step_seed(tc.seed, epoch, step, ctx.rank))
                         mask = model.sample_node_mask(batch, gen).to(device)
+                    if tc.mirror_prob > 0.0:
+                        gen = torch.Generator().manual_seed(augment_seed(tc.seed, epoch, step, ctx.rank))
+                        batch = mirror_scenes(batch, random_flips(batch.num_scenes, tc.mirror_prob, gen))
                     batch = batch.to(device)
                     loss = vectornet_loss(ddp(batch, mask), batch, alpha=tc.alpha, nll_beta=tc.nll_beta)
                     optimizer.zero_grad(set_to_none=True)
@@ -226,6 +261,8 @@ def train(
                     if tc.grad_clip is not None:
                         torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
                     optimizer.step()
+                    if average is not None:
+                        average.update(model)
                     sums += torch.stack([loss.total.detach(), loss.traj.detach(), loss.node.detach()]).double()
                     bar.update(1)
                     if (step + 1) % _POSTFIX_EVERY == 0 or step + 1 == len(steps):
@@ -246,7 +283,7 @@ def train(
                 }
                 improved = False
                 if val_store is not None:
-                    val = validate(model, val_store, config, device, ctx)
+                    val = validate(evaluated, val_store, config, device, ctx)
                     row.update({f"val_{k}": v for k, v in val.items()})
                     if val[SELECTION_METRIC] < best:
                         best, improved = val[SELECTION_METRIC], True
@@ -255,7 +292,7 @@ def train(
                 if ctx.is_main and logs is not None:
                     state = {
                         "model_config": model_config.to_dict(),
-                        "model": model.state_dict(),
+                        "model": evaluated.state_dict(),
                         "optimizer": optimizer.state_dict(),
                         "scheduler": scheduler.state_dict(),
                         "epoch": epoch + 1,
@@ -264,6 +301,9 @@ def train(
                         "run_config": config.to_dict(),
                         "metrics": {k: float(v) for k, v in row.items()},
                     }
+                    if average is not None:
+                        state[TRAINED_WEIGHTS] = model.state_dict()
+                        state["average_steps"] = average.steps
                     save_checkpoint(out / LAST, state)
                     if improved:
                         save_checkpoint(out / BEST, state)
@@ -278,7 +318,7 @@ def train(
             if logs is not None:
                 logs.close()
         done = history[-1]["epoch"] if history else float(start_epoch)
-        return TrainResult(out, model, int(done), best if math.isfinite(best) else None, history,
+        return TrainResult(out, evaluated, int(done), best if math.isfinite(best) else None, history,
                            time.perf_counter() - started)
     finally:
         shutdown_distributed(ctx)
