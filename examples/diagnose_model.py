@@ -1,0 +1,110 @@
+r"""Where a trained VectorNet's error comes from: attention sharpness, map coverage, fit on its own training data.
+
+Usage::
+
+    python examples/diagnose_model.py --checkpoint runs/av1-moving/best.pt --val outputs/av1-val \\
+        [--train outputs/av1-train-moving --train-samples 2000]
+
+Prints, for the validation store:
+
+* the global attention of each target over its scene: the mean largest weight, the mean entropy as a fraction
+  of the uniform distribution's (1.0 means the target's global feature is the mean of every value vector),
+  and the mean share of the weight on map polylines;
+* DE@3s of the model and of constant velocity, split by how far the true 3 s endpoint lies from the nearest map
+  vector point the model sees (a map that does not cover the future cannot help there);
+* with ``--train``, DE@3s of the model and of constant velocity on a seeded subset of the training store, to
+  tell underfitting from overfitting.
+
+The README's and docs/model.md's diagnostic numbers come from this script.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import torch
+
+from vectornet.baselines.constant_velocity import constant_velocity
+from vectornet.data.cache import SampleStore
+from vectornet.data.sample import Batch
+from vectornet.train.checkpoint import load_model
+from vectornet.train.evaluate import evaluate_constant_velocity, evaluate_model
+from vectornet.vectorize.features import NUM_OBJECT_TYPES, X_END, X_START, Y_END, Y_START
+
+COVERAGE_BINS_M: Final = (0.0, 1.0, 2.0, 5.0, float("inf"))
+
+
+def attention_summary(model: Any, batch: Batch) -> dict[str, float]:
+    """Mean largest weight, mean entropy / log(polylines) and mean weight on map polylines, over the targets."""
+    with torch.no_grad():
+        weights = model(batch).attention
+    scene = batch.polyline_scene
+    largest = torch.zeros(batch.num_scenes).scatter_reduce(0, scene, weights, "amax", include_self=False)
+    entropy = torch.zeros(batch.num_scenes).index_add_(0, scene, -weights.clamp_min(1e-12).log() * weights)
+    count = torch.bincount(scene, minlength=batch.num_scenes).double()
+    on_map = (batch.polyline_category >= NUM_OBJECT_TYPES).to(weights.dtype)
+    map_share = torch.zeros(batch.num_scenes).index_add_(0, scene, weights * on_map)
+    uniform = count.clamp_min(2.0).log()
+    return {
+        "polylines": float(count.mean()),
+        "largest_weight": float(largest.mean()),
+        "entropy_of_uniform": float((entropy.double() / uniform).mean()),
+        "map_share": float(map_share.mean()),
+    }
+
+
+def endpoint_coverage(batch: Batch) -> torch.Tensor:
+    """Distance (m) from each target's true last future position to the nearest map vector point it sees."""
+    is_map = (batch.polyline_category >= NUM_OBJECT_TYPES).index_select(0, batch.vector_polyline)
+    scene = batch.polyline_scene.index_select(0, batch.vector_polyline)[is_map]
+    vectors = batch.vectors[is_map]
+    points = torch.cat([vectors[:, [X_START, Y_START]], vectors[:, [X_END, Y_END]]])
+    owner = torch.cat([scene, scene])
+    distance = torch.linalg.vector_norm(points - batch.future[owner, -1], dim=1)
+    nearest = torch.full((batch.num_scenes,), float("inf"))
+    return nearest.scatter_reduce(0, owner, distance, "amin", include_self=True)
+
+
+def main() -> None:
+    """Parse the arguments and print the three diagnostics."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+    parser.add_argument("--checkpoint", type=Path, required=True)
+    parser.add_argument("--val", type=Path, required=True, help="validation cache")
+    parser.add_argument("--train", type=Path, help="training cache, for the fit on training samples")
+    parser.add_argument("--train-samples", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    model, _ = load_model(args.checkpoint)
+    val = SampleStore.load(args.val)
+    batch = val.batch(np.arange(len(val), dtype=np.int64))
+    print("attention:", {k: round(v, 4) for k, v in attention_summary(model, batch).items()})
+
+    with torch.no_grad():
+        predicted = model(batch).trajectories[:, 0, -1]
+    baseline = constant_velocity(batch.history, batch.history_valid, int(batch.future.shape[1]))[:, -1]
+    model_error = torch.linalg.vector_norm(predicted - batch.future[:, -1], dim=1)
+    baseline_error = torch.linalg.vector_norm(baseline - batch.future[:, -1], dim=1)
+    coverage = endpoint_coverage(batch)
+    for low, high in itertools.pairwise(COVERAGE_BINS_M):
+        rows = (coverage >= low) & (coverage < high)
+        print(f"3 s endpoint {low:g}-{high:g} m from the nearest map point: {int(rows.sum())} targets, "
+              f"DE@3s model {float(model_error[rows].mean()):.2f}, constant velocity "
+              f"{float(baseline_error[rows].mean()):.2f}")
+
+    if args.train is not None:
+        train = SampleStore.load(args.train)
+        rng = np.random.default_rng(args.seed)
+        subset = np.sort(rng.choice(len(train), min(args.train_samples, len(train)), replace=False))
+        fitted = evaluate_model(model, train, indices=subset).compute()["DE@3s"]
+        cv = evaluate_constant_velocity(train, indices=subset).compute()["DE@3s"]
+        print(f"training subset ({subset.size} samples): DE@3s model {fitted:.2f}, constant velocity {cv:.2f} "
+              f"(ratio {fitted / cv:.2f})")
+
+
+if __name__ == "__main__":
+    main()
