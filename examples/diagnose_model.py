@@ -10,6 +10,7 @@ Prints, for the validation store:
 * the global attention of each target over its scene: the mean largest weight, the mean entropy as a fraction
   of the uniform distribution's (1.0 means the target's global feature is the mean of every value vector),
   and the mean share of the weight on map polylines;
+* the DE@3s error split along and across the target's true final heading;
 * DE@3s of the model and of constant velocity, split by how far the true 3 s endpoint lies from the nearest map
   vector point the model sees (a map that does not cover the future cannot help there);
 * with ``--train``, DE@3s of the model and of constant velocity on a seeded subset of the training store, to
@@ -69,6 +70,15 @@ def endpoint_coverage(batch: Batch) -> torch.Tensor:
     return nearest.scatter_reduce(0, owner, distance, "amin", include_self=True)
 
 
+def longitudinal_lateral(error: torch.Tensor, future: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``[B, 2]`` endpoint error split along and across the direction of the true future's last step."""
+    heading = future[:, -1] - future[:, -2]
+    heading = heading / torch.linalg.vector_norm(heading, dim=1, keepdim=True).clamp_min(1e-6)
+    along = (error * heading).sum(1)
+    across = error[:, 0] * heading[:, 1] - error[:, 1] * heading[:, 0]
+    return along, across
+
+
 def main() -> None:
     """Parse the arguments and print the three diagnostics."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
@@ -89,6 +99,9 @@ def main() -> None:
     baseline = constant_velocity(batch.history, batch.history_valid, int(batch.future.shape[1]))[:, -1]
     model_error = torch.linalg.vector_norm(predicted - batch.future[:, -1], dim=1)
     baseline_error = torch.linalg.vector_norm(baseline - batch.future[:, -1], dim=1)
+    along, across = longitudinal_lateral(predicted - batch.future[:, -1], batch.future)
+    print(f"DE@3s {float(model_error.mean()):.2f}: mean |longitudinal| {float(along.abs().mean()):.2f}, "
+          f"mean |lateral| {float(across.abs().mean()):.2f} (along / across the true final heading)")
     coverage = endpoint_coverage(batch)
     for low, high in itertools.pairwise(COVERAGE_BINS_M):
         rows = (coverage >= low) & (coverage < high)

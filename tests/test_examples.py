@@ -57,3 +57,13 @@ def test_endpoint_coverage_is_the_distance_to_the_nearest_map_point(diagnose: Mo
     far = collate(vectorize_scenario(generate_scenario(1, 0), VectorizeConfig(targets="all")))
     far.future[:] += 1e4  # every endpoint far from every map point
     assert bool((diagnose.endpoint_coverage(far) > 9e3).all())
+
+
+def test_longitudinal_lateral_split(diagnose: ModuleType) -> None:
+    future = torch.zeros(2, 3, 2)
+    future[0, :, 0] = torch.tensor([1.0, 2.0, 3.0])  # heading +x
+    future[1, :, 1] = torch.tensor([1.0, 2.0, 3.0])  # heading +y
+    error = torch.tensor([[2.0, -1.0], [2.0, -1.0]])
+    along, across = diagnose.longitudinal_lateral(error, future)
+    torch.testing.assert_close(along, torch.tensor([2.0, -1.0]))
+    torch.testing.assert_close(across.abs(), torch.tensor([1.0, 2.0]))

@@ -95,6 +95,7 @@ class AttentionLayer(nn.Module):
         width: width of the Q/K/V projections (and of the output).
         heads: number of heads; ``width`` must be divisible by it.
         scaled: multiply the logits by ``1/sqrt(width / heads)``.
+        logit_scale_init: when given, the logits are also multiplied by a learnable scalar initialised at it.
     """
 
     def __init__(self, in_features: int, width: int, heads: int = 1, scaled: bool = False,
@@ -150,6 +151,7 @@ class GlobalGraph(nn.Module):
         num_layers: depth (the paper's default is 1).
         heads: attention heads per layer.
         scaled: use ``1/sqrt(d)`` logit scaling.
+        logit_scale_init: initial value of every layer's learnable logit multiplier; None: no multiplier.
     """
 
     def __init__(self, in_features: int, width: int = 64, num_layers: int = 1, heads: int = 1, scaled: bool = False,

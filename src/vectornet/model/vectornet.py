@@ -43,10 +43,14 @@ class ModelConfig:
     * ``cv_residual``: the decoded trajectory is a correction added to the constant-velocity extrapolation of the
       target's history (mean velocity of the last second, ``hz`` steps), so training starts from the classic
       baseline instead of from zero.
+    Two more are off by default:
+
     * ``history_skip``: the decoder also reads the target's last ten step velocities
       (:mod:`vectornet.model.kinematics`), the speed trend a max-pooled polyline encodes least directly.
+    * ``attention_logit_scale``: a learnable multiplier of the global graph's attention logits, initialised at this
+      value (absorbable into ``P_Q``); without it the attention stayed uniform on Argoverse 1 (docs/model.md).
 
-    :meth:`paper` returns the paper's model exactly (both off).
+    :meth:`paper` returns the paper's model exactly (all four off).
     """
 
     in_features: int = NUM_FEATURES
