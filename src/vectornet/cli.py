@@ -80,7 +80,9 @@ def _add_model_args(p: argparse.ArgumentParser, *, required: bool = True) -> Non
 
 
 def _add_precision_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
+    from vectornet.train.evaluate import PRECISIONS
+
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="bf16: run the model under bfloat16 autocast (faster on CPUs with AMX / AVX-512 bf16)")
 
 

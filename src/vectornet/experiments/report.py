@@ -43,13 +43,13 @@ logger = logging.getLogger(__name__)
 
 BASELINES_JSON: Final = "baselines.json"
 ABLATIONS_JSON: Final = "ablations.json"
+FLOPS_JSON: Final = "flops.json"
+STRONG_GAIN: Final = 0.10  # "helps a lot": at least a 10% lower DE@3s
 
 
 def results_path(results_dir: Path, dataset: str, name: str) -> Path:
     """Where the ``name`` results of ``dataset`` live: ``<results>/<dataset>-<name>``."""
     return results_dir / f"{dataset}-{name}"
-FLOPS_JSON: Final = "flops.json"
-STRONG_GAIN: Final = 0.10  # "helps a lot": at least a 10% lower DE@3s
 
 
 @dataclass(frozen=True)

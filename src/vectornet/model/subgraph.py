@@ -46,7 +46,7 @@ class _MaxPool(torch.autograd.Function):
     ) -> tuple[torch.Tensor, None, None]:
         nodes, vector_polyline, out = ctx.saved_tensors  # type: ignore[attr-defined]
         # The comparison is written as floats into the gathered maxima: multiplying by a bool mask instead
-        # promotes it element by element, which made this backward 2.5x slower.
+        # promotes it element by element, a slow path on CPU.
         attains = out.index_select(0, vector_polyline)
         torch.eq(nodes, attains, out=attains)
         return grad.index_select(0, vector_polyline).mul_(attains), None, None
@@ -87,7 +87,7 @@ class SubgraphLayer(nn.Module):
         else:
             per_polyline = torch.addmm(bias, pooled, weight[:, self.node_width :].t())
             # A plain GEMM then an in-place add of the gathered polyline half: addmm with the gathered tensor as
-            # its input copies it into the output first and was measured 5-7% slower per step.
+            # its input would first copy it into the output, one more pass over [V, hidden].
             z = torch.mm(h, weight[:, : self.node_width].t()).add_(per_polyline.index_select(0, vector_polyline))
         # In-place ReLU is safe: layer_norm saves its input and statistics for backward, not its output.
         out = F.layer_norm(z, self.norm.normalized_shape, self.norm.weight, self.norm.bias, self.norm.eps).relu_()

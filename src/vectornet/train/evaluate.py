@@ -19,7 +19,7 @@ from vectornet.data.sample import Batch, to_map_frame
 
 HEADLINE_KEYS: Final = ("ADE", "DE@1s", "DE@2s", "DE@3s")
 # Inference precisions: "bf16" runs the model under torch.autocast (matmuls in bfloat16, reductions and the
-# outputs in float32); on CPUs with AMX/AVX-512 bf16 it is ~1.5x faster, and on Argoverse 1 val it moved DE@3s by
+# outputs in float32). Its speed-up depends on the CPU and threads, and on Argoverse 1 val it moved DE@3s by
 # 5 mm (docs/training.md). Training always runs in float32.
 PRECISIONS: Final = ("fp32", "bf16")
 MULTIMODAL_KEYS: Final = ("minADE@6", "minFDE@6", "MR@6")
