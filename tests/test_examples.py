@@ -1,14 +1,17 @@
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import sys
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import pytest
 import torch
 
 from vectornet.data.sample import collate
+from vectornet.data.scenario import MapPolylines, Scenario
 from vectornet.data.synthetic import generate_scenario
 from vectornet.model import ModelConfig, VectorNet
 from vectornet.vectorize.config import VectorizeConfig
@@ -67,3 +70,56 @@ def test_longitudinal_lateral_split(diagnose: ModuleType) -> None:
     along, across = diagnose.longitudinal_lateral(error, future)
     torch.testing.assert_close(along, torch.tensor([2.0, -1.0]))
     torch.testing.assert_close(across.abs(), torch.tensor([1.0, 2.0]))
+
+
+@pytest.fixture(scope="module")
+def compare_maps() -> ModuleType:
+    return _load("compare_maps")
+
+
+def _keep_polylines(scenario: Scenario, keep: np.ndarray) -> Scenario:
+    m = scenario.map
+    xys = [m.xy[int(m.offsets[k]) : int(m.offsets[k + 1])] for k in np.flatnonzero(keep)]
+    return dataclasses.replace(scenario, map=MapPolylines.from_arrays(m.ids[keep], m.kind[keep], xys))
+
+
+def _shift_map(scenario: Scenario, dx: float) -> Scenario:
+    moved = scenario.map.xy + np.array([dx, 0.0])
+    return dataclasses.replace(scenario, map=dataclasses.replace(scenario.map, xy=moved))
+
+
+def test_distance_to_segments_is_point_to_segment(compare_maps: ModuleType) -> None:
+    segs = np.array([[[0.0, 0.0], [10.0, 0.0]]])
+    d = compare_maps.distance_to_segments(np.array([[5.0, 3.0], [-4.0, 3.0], [12.0, 0.0]]), segs)
+    np.testing.assert_allclose(d, [3.0, 5.0, 2.0])
+    assert np.isinf(compare_maps.distance_to_segments(np.zeros((1, 2)), np.zeros((0, 2, 2)))).all()
+
+
+def test_densify_keeps_vertices_and_spacing(compare_maps: ModuleType) -> None:
+    xy = np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 1.2]])
+    dense = compare_maps.densify(xy, step=0.5)
+    assert np.linalg.norm(np.diff(dense, axis=0), axis=1).max() <= 0.5 + 1e-9
+    for vertex in xy:
+        assert np.linalg.norm(dense - vertex, axis=1).min() < 1e-12
+
+
+def test_compare_finds_a_complete_map_complete_and_a_halved_map_incomplete(compare_maps: ModuleType) -> None:
+    scenes = [generate_scenario(seed, 0) for seed in range(3)]
+    steps = (0, scenes[0].current_step, scenes[0].history_steps + scenes[0].future_steps - 1)
+    same = compare_maps.compare([(s, s) for s in scenes], steps)
+    assert same["scenarios"] == 3
+    assert same["lane_recall"] == same["lane_precision"] == {"10m": 1.0, "30m": 1.0}
+    assert same["candidate_median_distance_m"] == same["reference_median_distance_m"]
+    halved = [_keep_polylines(s, np.arange(s.map.num_polylines) % 2 == 0) for s in scenes]
+    partial = compare_maps.compare(list(zip(halved, scenes, strict=True)), steps)
+    assert 0.0 < partial["lane_recall"]["30m"] < 1.0
+    assert partial["lane_precision"] == {"10m": 1.0, "30m": 1.0}
+    assert partial["reference_lanes_near"] == same["reference_lanes_near"]
+    empty = [_keep_polylines(s, np.zeros(s.map.num_polylines, dtype=bool)) for s in scenes]
+    none = compare_maps.compare(list(zip(empty, scenes, strict=True)), steps)
+    assert none["lane_recall"] == {"10m": 0.0, "30m": 0.0}
+    assert none["candidate_share_over_3m"] == [1.0, 1.0, 1.0]
+    assert none["candidate_median_distance_m"] == [None, None, None]
+    moved = [_shift_map(s, 5.0) for s in scenes]
+    shifted = compare_maps.compare(list(zip(moved, scenes, strict=True)), steps)
+    assert shifted["lane_precision"]["30m"] < 0.5
