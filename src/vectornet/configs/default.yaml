@@ -8,6 +8,8 @@ data:
   synthetic_seed: 0
   targets: all           # in-memory vectorization: every moving vehicle is a target
   hz: 10.0               # sampling rate: the DE@ts metrics and the model's constant-velocity prior
+  include_map: true      # in-memory vectorization keeps the map (a cache decides at preprocess: --no-map)
+  include_agents: true   # in-memory vectorization keeps the other agents (--no-agents)
 model:
   hidden: 64
   subgraph_layers: 3

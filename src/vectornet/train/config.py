@@ -41,6 +41,9 @@ class DataConfig:
         synthetic_seed: seed of the synthetic scenes (validation scenes use ``synthetic_seed + 1``).
         targets: target selection of in-memory vectorization ("focal" or "all": every moving vehicle).
         hz: sampling rate of the trajectories, used for the DE@ts metrics.
+        include_map: in-memory vectorization keeps the map polylines (false: the "none" context of the
+            ablations, as ``vectornet preprocess --no-map`` does for a cache).
+        include_agents: in-memory vectorization keeps the other agents (``--no-agents`` for a cache).
     """
 
     train: str | None = None
@@ -50,10 +53,12 @@ class DataConfig:
     synthetic_seed: int = 0
     targets: Literal["focal", "focal_and_scored", "all"] = "all"
     hz: float = 10.0
+    include_map: bool = True
+    include_agents: bool = True
 
     def vectorize_config(self) -> VectorizeConfig:
         """The vectorization used for in-memory (synthetic) scenes."""
-        return VectorizeConfig(targets=self.targets)
+        return VectorizeConfig(targets=self.targets, include_map=self.include_map, include_agents=self.include_agents)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,40 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vectornet.train.config import DataConfig
+from vectornet.train.data import build_stores, epoch_permutation
+from vectornet.vectorize.features import NUM_OBJECT_TYPES
+
+
+def _kinds(store: object) -> tuple[int, int]:
+    """(map polylines, agent polylines other than the targets) over the whole store."""
+    batch = store.batch(np.arange(len(store)))  # type: ignore[attr-defined]
+    category = batch.polyline_category.numpy()
+    on_map = int((category >= NUM_OBJECT_TYPES).sum())
+    return on_map, int(category.size - on_map - batch.num_scenes)
+
+
+@pytest.mark.parametrize(("include_map", "include_agents"), [(True, True), (True, False), (False, False)])
+def test_synthetic_stores_follow_the_context_switches(include_map: bool, include_agents: bool) -> None:
+    data = DataConfig(synthetic_train=3, synthetic_val=1, include_map=include_map, include_agents=include_agents)
+    train, val = build_stores(data)
+    assert val is not None and len(train) > 0
+    on_map, agents = _kinds(train)
+    assert (on_map > 0) == include_map
+    assert (agents > 0) == include_agents
+    full, _ = build_stores(DataConfig(synthetic_train=3))
+    assert len(train) == len(full)  # the same targets, only their context differs
+
+
+def test_build_stores_needs_training_data() -> None:
+    with pytest.raises(ValueError, match="no training data"):
+        build_stores(DataConfig())
+
+
+def test_epoch_permutation_is_a_pure_function_of_seed_and_epoch() -> None:
+    a = epoch_permutation(50, seed=3, epoch=2)
+    np.testing.assert_array_equal(a, epoch_permutation(50, seed=3, epoch=2))
+    assert sorted(a.tolist()) == list(range(50))
+    assert not np.array_equal(a, epoch_permutation(50, seed=3, epoch=3))
