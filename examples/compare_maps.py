@@ -130,9 +130,9 @@ def compare(pairs: Iterable[tuple[Scenario, Scenario]], steps: tuple[int, ...]) 
         for name, segs in (("candidate", candidate_segs), ("reference", reference_segs)):
             dist[name].append(distance_to_segments(positions[list(steps)], segs).tolist())
     result: dict[str, object] = {"scenarios": scenes, "steps": list(steps)}
-    for way, lanes in (("recall", "reference"), ("precision", "candidate")):
+    for way, side in (("recall", "reference"), ("precision", "candidate")):
         result[f"lane_{way}"] = {f"{r:g}m": _share(*counts[way, r]) for r in RECALL_RADII_M}
-        result[f"{lanes}_lanes_near"] = {f"{r:g}m": counts[way, r][0] for r in RECALL_RADII_M}
+        result[f"{side}_lanes_near"] = {f"{r:g}m": counts[way, r][0] for r in RECALL_RADII_M}
     for name, rows in dist.items():
         d = np.asarray(rows, dtype=np.float64).reshape(-1, len(steps))
         median = np.median(d, axis=0) if d.size else np.full(len(steps), np.nan)

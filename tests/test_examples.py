@@ -123,3 +123,24 @@ def test_compare_finds_a_complete_map_complete_and_a_halved_map_incomplete(compa
     moved = [_shift_map(s, 5.0) for s in scenes]
     shifted = compare_maps.compare(list(zip(moved, scenes, strict=True)), steps)
     assert shifted["lane_precision"]["30m"] < 0.5
+
+
+@pytest.fixture(scope="module")
+def partial_map() -> ModuleType:
+    return _load("partial_map")
+
+
+def test_thin_map_keeps_whole_polylines_reproducibly(partial_map: ModuleType) -> None:
+    scene = generate_scenario(2, 0)
+    half = partial_map.thin_map(scene, 0.5, seed=7)
+    half.validate()
+    m, h = scene.map, half.map
+    assert 0 < h.num_polylines < m.num_polylines
+    for k, pid in enumerate(h.ids):
+        j = int(np.flatnonzero(m.ids == pid)[0])
+        np.testing.assert_array_equal(h.xy[h.offsets[k] : h.offsets[k + 1]], m.xy[m.offsets[j] : m.offsets[j + 1]])
+        assert h.kind[k] == m.kind[j] and h.turn_direction[k] == m.turn_direction[j]
+    np.testing.assert_array_equal(partial_map.thin_map(scene, 0.5, seed=7).map.ids, h.ids)
+    assert partial_map.thin_map(scene, 1.0, seed=7).map.num_polylines == m.num_polylines
+    assert partial_map.thin_map(scene, 0.0, seed=7).map.num_polylines == 0
+    assert half.tracks is scene.tracks
