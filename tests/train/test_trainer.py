@@ -129,3 +129,11 @@ def test_rank_slices_are_disjoint_and_cover() -> None:
     single = rank_steps(order, 16, 0, 1)
     assert np.array_equal(np.concatenate(single), order)
     assert len(rank_steps(order[:17], 16, 1, 2)) == 1  # the 1-sample tail cannot feed 2 ranks
+
+
+def test_an_empty_training_store_is_an_error(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
+    train_store, val_store = tiny_stores
+    empty = train_store.subset(np.zeros(0, dtype=np.int64))
+    with pytest.raises(ValueError, match="no training samples"):
+        train(make_config(epochs=1), tmp_path / "run", train_store=empty, val_store=val_store)
+    assert not (tmp_path / "run" / LAST).exists()

@@ -188,6 +188,7 @@ def train(
 
     Raises:
         CheckpointError: when resuming from a missing, corrupted or mismatched checkpoint.
+        ValueError: when there is no training sample.
     """
     from vectornet.losses import vectornet_loss
     from vectornet.model.vectornet import VectorNet
@@ -201,6 +202,9 @@ def train(
 
             train_store, built_val = build_stores(config.data)
             val_store = val_store if val_store is not None else built_val
+        if len(train_store) == 0:
+            # Otherwise every epoch would run zero steps and the run would "finish" with an untrained model.
+            raise ValueError("no training samples: the training store is empty")
         device = resolve_device(tc.device, ctx)
         if tc.num_threads is not None:
             torch.set_num_threads(tc.num_threads)
