@@ -9,7 +9,8 @@ Both sources are read with vectornet's readers, and the scenarios present in bot
 scene's focal track at its last observed step:
 
 * lane recall: of the reference map's polylines that come within R metres of that position, the share the
-  candidate map holds (every point of the polyline, densified, lies within 0.5 m of a candidate segment);
+  candidate map holds (every point of the polyline, resampled every 0.5 m, lies within 0.5 m of a candidate
+  segment);
   lane precision: the same the other way round (a candidate lane that no reference lane explains is misplaced);
 * for each map, the distance from the focal track's position at several time steps (the history's start, the
   current step, the future's end) to the nearest map segment. Vehicles drive on lanes, so in a complete map
@@ -23,7 +24,6 @@ on the completeness of the Argoverse 1 tables' maps come from the command above.
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import sys
 from collections.abc import Iterable
@@ -35,10 +35,11 @@ import numpy.typing as npt
 from vectornet.data.readers import FORMATS, open_source
 from vectornet.data.scenario import Scenario
 from vectornet.errors import ScenarioError
+from vectornet.vectorize.resample import resample_polylines
 
 F64 = npt.NDArray[np.float64]
 
-DENSIFY_STEP_M: Final = 0.5
+RESAMPLE_STEP_M: Final = 0.5
 COVERED_TOLERANCE_M: Final = 0.5
 RECALL_RADII_M: Final = (10.0, 30.0)
 OFF_MAP_M: Final = 3.0
@@ -71,17 +72,6 @@ def distance_to_segments(points: F64, segs: F64, chunk: int = 256) -> F64:
     return out
 
 
-def densify(xy: F64, step: float = DENSIFY_STEP_M) -> F64:
-    """Points along a polyline no further apart than ``step``, its vertices included."""
-    if xy.shape[0] < 2:
-        return xy
-    pieces = [
-        a + np.linspace(0.0, 1.0, max(2, int(np.ceil(np.linalg.norm(b - a) / step)) + 1))[:-1, None] * (b - a)
-        for a, b in itertools.pairwise(xy)
-    ]
-    return np.concatenate([*pieces, xy[-1:]])
-
-
 def focal_positions(scenario: Scenario) -> F64 | None:
     """The first focal track's positions at every step (NaN where unobserved), or None without a focal track."""
     focal = scenario.focal_track_ids
@@ -100,14 +90,15 @@ def focal_positions(scenario: Scenario) -> F64 | None:
 def held_lanes(scenario: Scenario, other_segs: F64, centre: F64, radius: float) -> tuple[int, int]:
     """(the scene's map polylines within ``radius`` of ``centre``, how many of them the other map holds)."""
     m = scenario.map
-    near = covered = 0
-    for k in range(m.num_polylines):
-        xy = m.xy[int(m.offsets[k]) : int(m.offsets[k + 1])]
-        if xy.shape[0] == 0 or np.linalg.norm(xy - centre, axis=1).min() >= radius:
-            continue
-        near += 1
-        covered += bool((distance_to_segments(densify(xy), other_segs) <= COVERED_TOLERANCE_M).all())
-    return near, covered
+    closest = np.full(m.num_polylines, np.inf)
+    np.minimum.at(closest, m.polyline_index, np.linalg.norm(m.xy - centre, axis=1))
+    near = closest < radius
+    points, offsets = resample_polylines(m.xy, m.offsets, RESAMPLE_STEP_M)
+    owner = np.repeat(np.arange(m.num_polylines), np.diff(offsets))
+    checked = near[owner]
+    missed = np.zeros(m.num_polylines, dtype=bool)
+    np.logical_or.at(missed, owner[checked], distance_to_segments(points[checked], other_segs) > COVERED_TOLERANCE_M)
+    return int(near.sum()), int((near & ~missed).sum())
 
 
 def compare(pairs: Iterable[tuple[Scenario, Scenario]], steps: tuple[int, ...]) -> dict[str, object]:

@@ -23,13 +23,12 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 
-from vectornet.data.cache import SampleStore
 from vectornet.data.scenario import Scenario
 from vectornet.data.source import ScenarioSource
 from vectornet.data.synthetic import SyntheticSource
 from vectornet.errors import ScenarioError
 from vectornet.train.config import load_config
-from vectornet.train.data import vectorize_source
+from vectornet.train.data import source_store
 from vectornet.train.trainer import train
 
 
@@ -84,14 +83,15 @@ def main() -> None:
         raise SystemExit(f"--keep must be in [0, 1], got {args.keep}")
     config = load_config(args.config, args.set)
     seed, vectorize = config.data.synthetic_seed, config.data.vectorize_config()
-    stores = []
-    for scenes, scene_seed in ((args.train_scenes, seed), (args.val_scenes, seed + 1)):
-        source = ThinnedSource(SyntheticSource(scenes, seed=scene_seed), args.keep, scene_seed)
-        samples, skipped = vectorize_source(source, vectorize)
-        if skipped:
-            print(f"skipped scenes (seed {scene_seed}): {dict(skipped)}")
-        stores.append(SampleStore.from_samples(samples))
-    result = train(config, args.run_dir, train_store=stores[0], val_store=stores[1])
+    train_store, val_store = (
+        source_store(
+            ThinnedSource(SyntheticSource(scenes, seed=scene_seed), args.keep, scene_seed),
+            vectorize,
+            f"{scenes} synthetic scenes (seed {scene_seed}, map polylines kept with probability {args.keep:g})",
+        )
+        for scenes, scene_seed in ((args.train_scenes, seed), (args.val_scenes, seed + 1))
+    )
+    result = train(config, args.run_dir, train_store=train_store, val_store=val_store)
     print(f"{result.epochs_completed} epochs; best validation DE@3s {result.best_metric}")
 
 

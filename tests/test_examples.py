@@ -95,14 +95,6 @@ def test_distance_to_segments_is_point_to_segment(compare_maps: ModuleType) -> N
     assert np.isinf(compare_maps.distance_to_segments(np.zeros((1, 2)), np.zeros((0, 2, 2)))).all()
 
 
-def test_densify_keeps_vertices_and_spacing(compare_maps: ModuleType) -> None:
-    xy = np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 1.2]])
-    dense = compare_maps.densify(xy, step=0.5)
-    assert np.linalg.norm(np.diff(dense, axis=0), axis=1).max() <= 0.5 + 1e-9
-    for vertex in xy:
-        assert np.linalg.norm(dense - vertex, axis=1).min() < 1e-12
-
-
 def test_compare_finds_a_complete_map_complete_and_a_halved_map_incomplete(compare_maps: ModuleType) -> None:
     scenes = [generate_scenario(seed, 0) for seed in range(3)]
     steps = (0, scenes[0].current_step, scenes[0].history_steps + scenes[0].future_steps - 1)

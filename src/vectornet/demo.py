@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from vectornet.train.config import DataConfig, RunConfig, TrainConfig
-from vectornet.train.data import epoch_permutation, rank_steps, vectorize_source
+from vectornet.train.data import epoch_permutation, rank_steps, source_store
 from vectornet.train.evaluate import (
     CONSTANT_VELOCITY,
     evaluate_constant_velocity,
@@ -52,12 +52,7 @@ logger = logging.getLogger(__name__)
 
 
 def _vectorized(source: Any, keys: list[str]) -> Any:
-    from vectornet.data.cache import SampleStore
-
-    samples, skipped = vectorize_source(source, DEMO_VECTORIZE, keys)
-    if not samples:
-        raise ValueError(f"no usable samples in {len(keys)} synthetic scenes (skipped: {dict(skipped)})")
-    return SampleStore.from_samples(samples)
+    return source_store(source, DEMO_VECTORIZE, f"{len(keys)} synthetic scenes", keys)
 
 
 def _interesting(store: Any, count: int) -> np.ndarray:

@@ -47,17 +47,33 @@ def vectorize_source(
     return samples, skipped
 
 
+def source_store(
+    source: ScenarioSource, config: VectorizeConfig, name: str, keys: Sequence[str] | None = None
+) -> Any:
+    """A :class:`SampleStore` of the scenes ``keys`` (default: all) of ``source`` vectorized in memory.
+
+    ``name`` says which scenes in the log and in the error.
+
+    Raises:
+        ValueError: when no scene gives a sample.
+    """
+    from vectornet.data.cache import SampleStore
+
+    samples, skipped = vectorize_source(source, config, keys)
+    if skipped:
+        logger.info("%s skipped: %s", name, dict(skipped))
+    if not samples:
+        raise ValueError(f"no usable samples in {name}: {dict(skipped)}")
+    return SampleStore.from_samples(samples)
+
+
 def synthetic_store(num_scenarios: int, seed: int, config: VectorizeConfig) -> Any:
     """A :class:`SampleStore` of ``num_scenarios`` synthetic scenes generated and vectorized in memory."""
-    from vectornet.data.cache import SampleStore
     from vectornet.data.synthetic import SyntheticSource
 
-    samples, skipped = vectorize_source(SyntheticSource(num_scenarios, seed=seed), config)
-    if skipped:
-        logger.info("synthetic scenes skipped: %s", dict(skipped))
-    if not samples:
-        raise ValueError(f"no usable samples in {num_scenarios} synthetic scenes (seed {seed}): {dict(skipped)}")
-    return SampleStore.from_samples(samples)
+    return source_store(
+        SyntheticSource(num_scenarios, seed=seed), config, f"{num_scenarios} synthetic scenes (seed {seed})"
+    )
 
 
 def load_store(path: str | Path) -> Any:
