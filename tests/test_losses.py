@@ -108,3 +108,41 @@ def test_beta_nll_of_one_gives_the_mean_a_scale_free_gradient() -> None:
                     future, torch.ones(1, 4, dtype=torch.bool)).backward()
     assert plain_scale.grad is not None
     assert plain_scale.grad.abs().sum() < grads[1].abs().sum()
+
+
+def test_laplace_nll_is_a_normalised_density_whose_mean_gradient_has_unit_length() -> None:
+    from vectornet.losses import laplace_nll
+
+    # Error (3, 4) -> distance 5, b = 2: NLL = 5 / 2 + 2·log 2 + log 2π.
+    nll = laplace_nll(torch.tensor([[1.0, 1.0]]), torch.tensor([math.log(2.0)]), torch.tensor([[4.0, 5.0]]))
+    torch.testing.assert_close(nll, torch.tensor([2.5 + 2 * math.log(2.0) + math.log(2 * math.pi)]))
+    # exp(-NLL) integrates to 1 over the plane (polar grid quadrature).
+    b = 0.8
+    r = torch.linspace(0.0, 40.0, 200_001, dtype=torch.float64)
+    density = torch.exp(-laplace_nll(torch.zeros(r.numel(), 2, dtype=torch.float64),
+                                     torch.full((r.numel(),), math.log(b), dtype=torch.float64),
+                                     torch.stack([r, torch.zeros_like(r)], 1)))
+    assert float(torch.trapezoid(density * 2 * math.pi * r, r)) == pytest.approx(1.0, rel=1e-6)
+    # The mean's gradient is the unit direction / b at any distance: far steps do not dominate the loss.
+    for far in (0.5, 50.0):
+        mean = torch.zeros(2, requires_grad=True)
+        laplace_nll(mean, torch.tensor(0.0), torch.tensor([far, 0.0])).backward()
+        assert mean.grad is not None
+        torch.testing.assert_close(mean.grad, torch.tensor([-1.0, 0.0]))
+    exact = torch.ones(2, requires_grad=True)
+    laplace_nll(exact, torch.tensor(0.0), torch.ones(2)).backward()
+    assert exact.grad is not None and torch.isfinite(exact.grad).all()
+
+
+def test_trajectory_loss_picks_the_nll_and_rejects_beta_with_laplace() -> None:
+    from vectornet.losses import laplace_nll
+
+    torch.manual_seed(0)
+    traj, log_scale, future = torch.randn(2, 1, 4, 2), 0.3 * torch.randn(2, 1, 4), torch.randn(2, 4, 2)
+    valid = torch.ones(2, 4, dtype=torch.bool)
+    got = trajectory_loss(prediction(traj, log_scale), future, valid, nll="laplace")
+    torch.testing.assert_close(got, laplace_nll(traj[:, 0], log_scale[:, 0], future).mean())
+    with pytest.raises(ValueError, match="Gaussian NLL only"):
+        trajectory_loss(prediction(traj, log_scale), future, valid, nll_beta=0.5, nll="laplace")
+    with pytest.raises(ValueError, match="unknown trajectory NLL"):
+        trajectory_loss(prediction(traj, log_scale), future, valid, nll="cauchy")

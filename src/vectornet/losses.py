@@ -25,6 +25,8 @@ from vectornet.data.sample import Batch
 from vectornet.model.vectornet import Prediction
 
 _LOG_2PI: Final = math.log(2.0 * math.pi)
+# Keeps the distance's gradient finite where a step is predicted exactly (1e-6 m, far below any error we measure).
+_DISTANCE_EPS: Final = 1e-12
 
 
 @dataclass
@@ -42,15 +44,34 @@ def gaussian_nll(positions: torch.Tensor, log_scale: torch.Tensor, target: torch
     return 0.5 * squared * torch.exp(-2.0 * log_scale) + 2.0 * log_scale + _LOG_2PI
 
 
-def trajectory_loss(
-    pred: Prediction, future: torch.Tensor, future_valid: torch.Tensor, nll_beta: float = 0.0
-) -> torch.Tensor:
-    """``L_traj``: winner-takes-all Gaussian NLL over the valid steps plus the mode cross-entropy (K > 1).
+def laplace_nll(positions: torch.Tensor, log_scale: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-step NLL of ``target`` under isotropic 2-D Laplace densities ``exp(-|x - μ| / b) / (2π b²)``.
 
-    ``nll_beta > 0`` weights each step's NLL by ``σ^(2β)`` without gradient (β-NLL, Seitzer et al., ICLR 2022):
-    the mean's gradient then scales as ``1/σ^(2-2β)`` instead of ``1/σ²``, so steps the model is unsure of
-    (the long horizons, early in training) still pull the mean. ``0`` is the paper's plain NLL.
+    ``b = exp(log_scale)``. Its mean minimises the expected *distance* (the spatial median), which is what ADE and
+    DE@ts measure, where the Gaussian's minimises the expected squared distance (the mean).
     """
+    distance = ((positions - target).square().sum(-1) + _DISTANCE_EPS).sqrt()
+    return distance * torch.exp(-log_scale) + 2.0 * log_scale + _LOG_2PI
+
+
+TRAJECTORY_NLLS: Final = {"gaussian": gaussian_nll, "laplace": laplace_nll}
+
+
+def trajectory_loss(
+    pred: Prediction, future: torch.Tensor, future_valid: torch.Tensor, nll_beta: float = 0.0,
+    nll: str = "gaussian",
+) -> torch.Tensor:
+    """``L_traj``: winner-takes-all NLL over the valid steps plus the mode cross-entropy (K > 1).
+
+    ``nll`` is the per-step density: ``"gaussian"`` (the paper's) or ``"laplace"`` (:func:`laplace_nll`, beyond
+    the paper). ``nll_beta > 0`` weights each step's Gaussian NLL by ``σ^(2β)`` without gradient (β-NLL, Seitzer
+    et al., ICLR 2022): the mean's gradient then scales as ``1/σ^(2-2β)`` instead of ``1/σ²``, so steps the model
+    is unsure of (the long horizons, early in training) still pull the mean. ``0`` is the paper's plain NLL.
+    """
+    if nll not in TRAJECTORY_NLLS:
+        raise ValueError(f"unknown trajectory NLL {nll!r}; expected one of {sorted(TRAJECTORY_NLLS)}")
+    if nll_beta and nll != "gaussian":
+        raise ValueError(f"nll_beta={nll_beta} is defined for the Gaussian NLL only, not {nll!r}")
     valid = future_valid.to(pred.trajectories.dtype)  # [B, T]
     steps = valid.sum()
     with torch.no_grad():
@@ -58,10 +79,10 @@ def trajectory_loss(
         best = (distance * valid.unsqueeze(1)).sum(-1).argmin(1)  # same argmin as the masked mean
     rows = torch.arange(best.shape[0], device=best.device)
     log_scale = pred.log_scale[rows, best]
-    nll = gaussian_nll(pred.trajectories[rows, best], log_scale, future)  # [B, T]
+    per_step = TRAJECTORY_NLLS[nll](pred.trajectories[rows, best], log_scale, future)  # [B, T]
     if nll_beta:
-        nll = nll * torch.exp(2.0 * nll_beta * log_scale.detach())
-    loss = (nll * valid).sum() / steps.clamp(min=1.0)
+        per_step = per_step * torch.exp(2.0 * nll_beta * log_scale.detach())
+    loss = (per_step * valid).sum() / steps.clamp(min=1.0)
     if pred.mode_logits.shape[1] > 1:
         has_future = future_valid.any(1)
         cross_entropy = F.cross_entropy(pred.mode_logits, best, reduction="none")
@@ -76,8 +97,10 @@ def node_loss(pred: Prediction) -> torch.Tensor:
     return F.huber_loss(pred.node_pred, pred.node_target, delta=1.0)
 
 
-def vectornet_loss(pred: Prediction, batch: Batch, alpha: float = 1.0, nll_beta: float = 0.0) -> LossOutput:
-    """``L = L_traj + alpha * L_node`` for a batch (the paper uses ``alpha = 1`` and ``nll_beta = 0``)."""
-    traj = trajectory_loss(pred, batch.future, batch.future_valid, nll_beta)
+def vectornet_loss(
+    pred: Prediction, batch: Batch, alpha: float = 1.0, nll_beta: float = 0.0, nll: str = "gaussian"
+) -> LossOutput:
+    """``L = L_traj + alpha * L_node`` for a batch (the paper: ``alpha = 1``, Gaussian, ``nll_beta = 0``)."""
+    traj = trajectory_loss(pred, batch.future, batch.future_valid, nll_beta, nll)
     node = node_loss(pred)
     return LossOutput(total=traj + alpha * node, traj=traj, node=node)

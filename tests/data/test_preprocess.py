@@ -201,6 +201,7 @@ def test_cli_options_build_the_config(tmp_path: Path) -> None:
             "10",
             "--no-agents",
             "--partial-future",
+            "--partial-history",
             "--shard",
             "1/2",
             "--workers",
@@ -217,6 +218,7 @@ def test_cli_options_build_the_config(tmp_path: Path) -> None:
         history_steps=10,
         include_agents=False,
         require_full_future=False,
+        target_full_window=False,
     )
     assert args.shard == (1, 2) and args.workers == 3
     with pytest.raises(SystemExit):

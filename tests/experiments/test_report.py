@@ -78,3 +78,19 @@ def test_findings_follow_the_numbers() -> None:
 def test_render_with_no_results(tmp_path: Path) -> None:
     text = render_report(tmp_path / "none", tmp_path / "doc.md", ["argoverse1"], command="x")
     assert text.startswith("# Reproducing")
+
+
+def test_report_states_the_measured_map_coverage(report_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    results = tmp_path / "results"
+    shutil.copytree(report_dir / "results", results)
+    coverage = {"command": "python examples/compare_maps.py ...", "scenarios": 7, "steps": [0, 19, 49],
+                "lane_recall": {"10m": 0.54, "30m": 0.37}, "lane_precision": {"10m": 1.0, "30m": 1.0},
+                "candidate_share_over_3m": [0.5, 0.0, 0.6], "reference_share_over_3m": [0.3, 0.0, 0.21]}
+    (results / "synthetic-map-completeness.json").write_text(json.dumps(coverage))
+    text = render_report(results, tmp_path / "doc.md", ["synthetic"], command="x")
+    section = text.split("## The map the numbers were measured with", 1)[1].split("## Table 5", 1)[0]
+    assert "7 scenarios" in section and "54 %" in section and "37 %" in section
+    assert "step 49" in section and "60 %" in section and "21 %" in section
+    assert "## The map the numbers" not in (report_dir / "results.md").read_text()

@@ -60,6 +60,8 @@ def test_file_then_set_overrides(tmp_path: Path) -> None:
         (["train.lr"], "section.key=value"),
         (["train.epochs=many"], "train.epochs"),
         (["train.prefetch=3"], "train.prefetch"),
+        (["train.traj_nll=cauchy"], "train.traj_nll"),
+        (["train.traj_nll=laplace", "train.nll_beta=0.5"], "nll_beta"),
     ],
 )
 def test_bad_overrides_name_the_key(overrides: list[str], needle: str) -> None:

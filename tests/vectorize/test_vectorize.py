@@ -296,3 +296,29 @@ def test_map_selection_uses_resampled_points() -> None:
     s = _only(_scene([("t", 0, 2, steps, xy)], [(1, corner), (0, through)]), VectorizeConfig(map_radius_m=65.0))
     assert s.polyline_category.tolist() == [0, ft.category_of_map_kind(0)] + [ft.category_of_map_kind(0)] * 9
     assert s.num_vectors == 19 + 200
+
+
+def test_all_targets_with_partial_history() -> None:
+    steps = np.arange(50)
+    full = np.stack([steps * 1.0, np.zeros(50)], 1)
+    late = np.arange(12, 50)  # enters the scene 8 steps before the current step 19
+    entering = np.stack([late * 1.0, np.full(late.size, 4.0)], 1)
+    crawling = np.stack([np.arange(15, 50) * 0.05, np.full(35, -4.0)], 1)  # moves 1.7 m from its first step
+    lane = (int(PolylineKind.LANE_CENTERLINE), np.array([[0.0, 0.0], [60.0, 0.0]]))
+    scene = _scene(
+        [("a", 0, int(TrackRole.FOCAL), steps, full), ("b", 0, 0, late, entering),
+         ("c", 0, 0, np.arange(15, 50), crawling)],
+        [lane],
+    )
+    all_cfg = VectorizeConfig(targets="all", target_min_motion_m=2.0)
+    assert [s.track_id for s in vectorize_scenario(scene, all_cfg)] == ["a"]
+    partial = dataclasses.replace(all_cfg, target_full_window=False)
+    samples = vectorize_scenario(scene, partial)
+    assert [s.track_id for s in samples] == ["a", "b"]  # "c" moves less than 2 m from where it was first seen
+    b = samples[1]
+    assert b.history_valid.sum() == 8 and b.history_valid[-8:].all() and b.future_valid.all()
+    np.testing.assert_allclose(b.origin, [19.0, 4.0])
+    assert np.bincount(b.vector_polyline)[b.target_polyline] == 7
+    # min_history_steps still applies to such targets.
+    strict = dataclasses.replace(partial, min_history_steps=9)
+    assert [s.track_id for s in vectorize_scenario(scene, strict)] == ["a"]

@@ -37,7 +37,8 @@ train:
   weight_decay: 0.0
   grad_clip: null
   alpha: 1.0
-  nll_beta: 0.0         # 0: the paper's Gaussian NLL; 0.5: beta-NLL
+  traj_nll: gaussian    # the paper's; laplace: beyond the paper, its mean is the spatial median
+  nll_beta: 0.0         # 0: the paper's Gaussian NLL; 0.5: beta-NLL (Gaussian only)
   mirror_prob: 0.0      # beyond the paper: mirror a training scene left-right with this probability
   ema_decay: 0.0        # beyond the paper: evaluate a moving average of the weights (e.g. 0.999); 0: off
   seed: 0

@@ -354,6 +354,8 @@ _CONFIG_FLAGS: Final[tuple[tuple[str, str, bool, str], ...]] = (
     ("--no-map", "include_map", False, "drop map polylines"),
     ("--no-agents", "include_agents", False, "drop other agents"),
     ("--partial-future", "require_full_future", False, "allow targets with unobserved future steps (masked)"),
+    ("--partial-history", "target_full_window", False,
+     "--targets all: also vehicles first seen during the history (--min-history-steps still applies)"),
     ("--no-source-heading", "use_source_heading", False, "always take the heading from the history"),
 )
 

@@ -44,6 +44,8 @@ logger = logging.getLogger(__name__)
 BASELINES_JSON: Final = "baselines.json"
 ABLATIONS_JSON: Final = "ablations.json"
 FLOPS_JSON: Final = "flops.json"
+# Written by examples/compare_maps.py: how much of a reference map a dataset's own map holds.
+MAP_COVERAGE_JSON: Final = "{dataset}-map-completeness.json"
 STRONG_GAIN: Final = 0.10  # "helps a lot": at least a 10% lower DE@3s
 
 
@@ -339,6 +341,30 @@ def _train_size_note(res: Mapping[str, Any], dataset: str) -> str:
             f"{scene_text}).{steps}")
 
 
+def map_coverage_lines(results_dir: Path, datasets: Sequence[str]) -> list[str]:
+    """One paragraph per dataset with a map-completeness file: the context the map rows were trained with."""
+    lines: list[str] = []
+    for d in datasets:
+        path = results_dir / MAP_COVERAGE_JSON.format(dataset=d)
+        if not path.is_file():
+            continue
+        m = read_json(path)
+        steps = list(m["steps"])
+        last = len(steps) - 1
+        lines += [
+            f"- {DATASET_LABELS.get(d, d)}: measured on the {m['scenarios']} scenarios that have the published map "
+            f"too (`{m['command']}`), the dataset's map holds {100 * m['lane_recall']['10m']:.0f} % of the published "
+            f"lanes within 10 m of the focal agent and {100 * m['lane_recall']['30m']:.0f} % within 30 m (lane "
+            f"precision {m['lane_precision']['30m']:.2f}: lanes are missing, not misplaced). The focal agent's "
+            f"position at step {steps[last]} is more than 3 m from every lane in "
+            f"{100 * m['candidate_share_over_3m'][last]:.0f} % of them with the dataset's map, against "
+            f"{100 * m['reference_share_over_3m'][last]:.0f} % with the published one. A map without the lanes a "
+            "vehicle drives onto cannot show where it goes, so the map-context findings above are measured with "
+            "part of the map missing.",
+        ]
+    return ["## The map the numbers were measured with", "", *lines, ""] if lines else []
+
+
 def render_report(results_dir: Path, doc_path: Path, datasets: Sequence[str], *, command: str = "") -> str:
     """Write the markdown report from the results files (and the curve PNGs beside them); returns the text."""
     datasets = list(dict.fromkeys(datasets))
@@ -373,7 +399,8 @@ def render_report(results_dir: Path, doc_path: Path, datasets: Sequence[str], *,
         lin = is_linear(growth) if growth else False
         lines.append(f"- FLOPs grow linearly with the number of targets n: {_verdict(lin)} "
                      f"({len(growth)} values of n measured).")
-    lines += ["", "## Table 5: K=1 comparison", "",
+    lines += ["", *map_coverage_lines(results_dir, present)]
+    lines += ["## Table 5: K=1 comparison", "",
               "Ours: validation. Paper: constant velocity, nearest neighbour and LSTM ED on the Argoverse test set "
               "(Table 5; VectorNet there: DE@3s 4.01, ADE 1.81); the ConvNet and VectorNet rows on validation "
               "(Tables 1, 2 and 4), the in-house column from Tables 1 and 2.", ""]

@@ -75,7 +75,9 @@ class TrainConfig:
         weight_decay: Adam weight decay.
         grad_clip: clip the gradient norm to this value; None disables clipping.
         alpha: weight of the node-completion loss (paper eq. 5).
-        nll_beta: β of the β-NLL trajectory loss; 0 is the paper's plain Gaussian NLL.
+        traj_nll: the trajectory loss's per-step density: "gaussian" (the paper's) or "laplace" (beyond the
+            paper: its mean is the spatial median, the minimiser of the displacement metrics; :mod:`vectornet.losses`).
+        nll_beta: β of the β-NLL trajectory loss (Gaussian only); 0 is the paper's plain Gaussian NLL.
         mirror_prob: probability that a training scene is mirrored left-right in its target frame
             (:mod:`vectornet.data.augment`, beyond the paper); 0 disables the augmentation.
         ema_decay: beyond the paper: validate, checkpoint and evaluate an exponential moving average of the
@@ -98,6 +100,7 @@ class TrainConfig:
     weight_decay: float = 0.0
     grad_clip: float | None = None
     alpha: float = 1.0
+    traj_nll: Literal["gaussian", "laplace"] = "gaussian"
     nll_beta: float = 0.0
     mirror_prob: float = 0.0
     ema_decay: float = 0.0
@@ -114,6 +117,8 @@ class TrainConfig:
             raise ConfigError(f"train.mirror_prob must be in [0, 1], got {self.mirror_prob}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ConfigError(f"train.ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.nll_beta and self.traj_nll != "gaussian":
+            raise ConfigError(f"train.nll_beta={self.nll_beta} applies to train.traj_nll=gaussian only")
 
 
 @dataclass(frozen=True)

@@ -259,7 +259,8 @@ def train(
                         gen = torch.Generator().manual_seed(augment_seed(tc.seed, epoch, step, ctx.rank))
                         batch = mirror_scenes(batch, random_flips(batch.num_scenes, tc.mirror_prob, gen))
                     batch = batch.to(device)
-                    loss = vectornet_loss(ddp(batch, mask), batch, alpha=tc.alpha, nll_beta=tc.nll_beta)
+                    loss = vectornet_loss(ddp(batch, mask), batch, alpha=tc.alpha, nll_beta=tc.nll_beta,
+                                          nll=tc.traj_nll)
                     optimizer.zero_grad(set_to_none=True)
                     torch.autograd.backward(loss.total)
                     if tc.grad_clip is not None:

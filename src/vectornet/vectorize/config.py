@@ -25,7 +25,11 @@ class VectorizeConfig:
         targets: "focal" (the dataset's focal track), "focal_and_scored" (plus AV2 scored tracks) or
             "all" (every track of ``target_object_types`` observed at every history and future step).
         target_object_types: object type names eligible as targets in the "all" mode.
-        target_min_motion_m: in the "all" mode, skip targets that move less than this over the window.
+        target_full_window: in the "all" mode, a target must be observed at every window step; off, the
+            ``min_history_steps`` and ``require_full_future`` rules decide, as for a focal target (vehicles
+            that enter the scene during the history then count too).
+        target_min_motion_m: in the "all" mode, skip targets that move less than this over the window (from
+            their first observed step).
         min_history_steps: a target needs at least this many observed history steps, the current one
             included.
         require_full_future: a target needs every future step observed (off: masked instead).
@@ -47,6 +51,7 @@ class VectorizeConfig:
     include_agents: bool = True
     targets: TargetMode = "focal"
     target_object_types: tuple[str, ...] = field(default=("vehicle",))
+    target_full_window: bool = True
     target_min_motion_m: float = 0.0
     min_history_steps: int = 2
     require_full_future: bool = True

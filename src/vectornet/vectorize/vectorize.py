@@ -131,7 +131,9 @@ def _select_targets(scenario: Scenario, config: VectorizeConfig, window: _Window
         candidate = np.isin(tracks.role, [TrackRole.FOCAL, TrackRole.SCORED])
     elif config.targets == "all":
         types = [int(ObjectType.parse(name)) for name in config.target_object_types]
-        candidate = np.isin(tracks.object_type, types) & valid.all(axis=1)
+        candidate = np.isin(tracks.object_type, types)
+        if config.target_full_window:
+            candidate &= valid.all(axis=1)
     else:
         raise ValueError(f"unknown target mode {config.targets!r}")
 
@@ -141,7 +143,8 @@ def _select_targets(scenario: Scenario, config: VectorizeConfig, window: _Window
     future_ok = np.logical_or(valid[:, h:].all(axis=1), not config.require_full_future)
     eligible = candidate & current_ok & history_ok & future_ok
     if config.targets == "all" and config.target_min_motion_m > 0:
-        motion = np.linalg.norm(xy - xy[:, :1], axis=2).max(axis=1, initial=0.0)
+        first = xy[np.arange(len(xy)), np.argmax(valid, axis=1)]
+        motion = np.where(valid, np.linalg.norm(xy - first[:, None], axis=2), 0.0).max(axis=1, initial=0.0)
         eligible &= motion >= config.target_min_motion_m
     if eligible.any():
         return np.flatnonzero(eligible)
@@ -151,7 +154,8 @@ def _select_targets(scenario: Scenario, config: VectorizeConfig, window: _Window
         what = (
             "focal track"
             if config.targets != "all"
-            else (f"track of types {list(config.target_object_types)} observed at all {window.length} window steps")
+            else f"track of types {list(config.target_object_types)}"
+            + (f" observed at all {window.length} window steps" if config.target_full_window else "")
         )
         raise ScenarioError(NO_TARGET, f"no {what}", scenario_id=sid)
     k = int(np.flatnonzero(candidate)[0])
