@@ -94,3 +94,20 @@ def test_demo_plans_to_the_budget() -> None:
     assert epochs == 3 and 50 <= scenes < 3000
     steps = epochs * (scenes * 10.0 / 64 + 1000 / 64 / 3)
     assert steps * 0.5 <= 5.0 * 60 * 1.05
+
+
+def test_train_on_several_caches(tmp_path: Path) -> None:
+    from vectornet.train.data import synthetic_store
+    from vectornet.vectorize.config import VectorizeConfig
+
+    caches = []
+    for seed in (0, 1):
+        cache = tmp_path / f"cache{seed}"
+        cache.mkdir()
+        synthetic_store(1, seed, VectorizeConfig(targets="all")).save(cache / "part-00000.npz")
+        caches.append(str(cache))
+    run = tmp_path / "run"
+    rc = main(["-q", "train", "--train", *caches, "--run-dir", str(run), "--device", "cpu", *TINY_MODEL,
+               "--set", "train.epochs=1", "--set", "train.tensorboard=false", "--set", "train.progress=false"])
+    assert rc == 0
+    assert yaml.safe_load((run / "config.yaml").read_text())["data"]["train"] == caches

@@ -112,7 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.add_argument("--run-dir", type=Path, default=Path("runs/vectornet"), help="checkpoints, logs, config")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt with RUN_DIR/config.yaml")
-    p.add_argument("--train", type=str, help="training cache directory (sets data.train)")
+    p.add_argument("--train", type=str, nargs="+",
+                   help="training cache directory, or several whose samples are concatenated (sets data.train)")
     p.add_argument("--val", type=str, help="validation cache directory (sets data.val)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="sets train.device")
 
@@ -174,9 +175,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from vectornet.train.trainer import train
 
     overrides = list(args.overrides)
-    for flag, key in ((args.train, "data.train"), (args.val, "data.val"), (args.device, "train.device")):
+    caches = None if args.train is None else args.train[0] if len(args.train) == 1 else list(args.train)
+    for flag, key in ((caches, "data.train"), (args.val, "data.val"), (args.device, "train.device")):
         if flag is not None:
-            overrides.append(f"{key}={json.dumps(str(flag))}")
+            overrides.append(f"{key}={json.dumps(flag if isinstance(flag, list) else str(flag))}")
     saved = args.run_dir / "config.yaml"
     base = args.config if args.config is not None else (saved if args.resume and saved.is_file() else None)
     config = load_config(base, overrides)

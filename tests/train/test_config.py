@@ -61,6 +61,8 @@ def test_file_then_set_overrides(tmp_path: Path) -> None:
         (["train.epochs=many"], "train.epochs"),
         (["train.prefetch=3"], "train.prefetch"),
         (["train.traj_nll=cauchy"], "train.traj_nll"),
+        (["data.train=[]"], "non-empty list"),
+        (["data.train=[a, 3]"], r"data\.train"),
         (["train.traj_nll=laplace", "train.nll_beta=0.5"], "nll_beta"),
     ],
 )

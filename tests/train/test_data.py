@@ -1,5 +1,8 @@
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -38,3 +41,22 @@ def test_epoch_permutation_is_a_pure_function_of_seed_and_epoch() -> None:
     np.testing.assert_array_equal(a, epoch_permutation(50, seed=3, epoch=2))
     assert sorted(a.tolist()) == list(range(50))
     assert not np.array_equal(a, epoch_permutation(50, seed=3, epoch=3))
+
+
+def test_a_list_of_training_caches_is_concatenated_in_order(tmp_path: Path) -> None:
+    from vectornet.train.config import load_config
+    from vectornet.train.data import synthetic_store
+    from vectornet.vectorize.config import VectorizeConfig
+
+    parts = [synthetic_store(2, seed, VectorizeConfig(targets="all")) for seed in (0, 1)]
+    for i, part in enumerate(parts):
+        (tmp_path / f"c{i}").mkdir()
+        part.save(tmp_path / f"c{i}" / "part-00000.npz")
+    paths = [str(tmp_path / "c0"), str(tmp_path / "c1")]
+    config = load_config(None, [f"data.train={json.dumps(paths)}"])
+    assert config.data.train == paths
+    train, _ = build_stores(config.data)
+    assert len(train) == len(parts[0]) + len(parts[1])
+    np.testing.assert_array_equal(train.scenario_ids, np.concatenate([p.scenario_ids for p in parts]))
+    one, _ = build_stores(DataConfig(train=paths[1]))
+    assert len(one) == len(parts[1])

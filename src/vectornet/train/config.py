@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -34,7 +35,8 @@ class DataConfig:
     """Where the training data comes from.
 
     Attributes:
-        train: preprocessed cache directory of the training samples (``vectornet preprocess`` output).
+        train: preprocessed cache directory of the training samples (``vectornet preprocess`` output), or a
+            list of them, concatenated in order (e.g. caches of several time windows of the same scenarios).
         val: preprocessed cache directory of the validation samples; None trains without validation.
         synthetic_train: when ``train`` is None, generate this many synthetic scenes in memory instead.
         synthetic_val: synthetic validation scenes generated in memory when ``val`` is None.
@@ -46,7 +48,7 @@ class DataConfig:
         include_agents: in-memory vectorization keeps the other agents (``--no-agents`` for a cache).
     """
 
-    train: str | None = None
+    train: str | list[str] | None = None
     val: str | None = None
     synthetic_train: int = 0
     synthetic_val: int = 0
@@ -217,6 +219,20 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
             return None
         inner = [a for a in args if a is not type(None)]
         return _coerce(value, inner[0] if len(inner) == 1 else typing.Union[tuple(inner)], where)  # noqa: UP007
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        for alternative in args:
+            try:
+                return _coerce(value, alternative, where)
+            except ConfigError:
+                # A list offered where a list is allowed: its own error (empty, bad item) says more.
+                if isinstance(value, list) and typing.get_origin(alternative) is list:
+                    raise
+        names = " or ".join(getattr(a, "__name__", str(a)) for a in args)
+        raise ConfigError(f"{where}: expected {names}, got {value!r}")
+    if typing.get_origin(hint) is list:
+        if not isinstance(value, list) or not value:
+            raise ConfigError(f"{where}: expected a non-empty list, got {value!r}")
+        return [_coerce(item, args[0], f"{where}[{i}]") for i, item in enumerate(value)]
     if hint is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true/false, got {value!r}")

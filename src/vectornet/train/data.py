@@ -86,7 +86,11 @@ def load_store(path: str | Path) -> Any:
 def build_stores(data: DataConfig) -> tuple[Any, Any | None]:
     """The training and (optional) validation stores described by the ``data`` section."""
     vcfg = data.vectorize_config()
-    if data.train is not None:
+    if isinstance(data.train, list):
+        from vectornet.data.cache import SampleStore
+
+        train = SampleStore.concatenate([load_store(path) for path in data.train])
+    elif data.train is not None:
         train = load_store(data.train)
     elif data.synthetic_train > 0:
         train = synthetic_store(data.synthetic_train, data.synthetic_seed, vcfg)
