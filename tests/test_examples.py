@@ -136,3 +136,25 @@ def test_thin_map_keeps_whole_polylines_reproducibly(partial_map: ModuleType) ->
     assert partial_map.thin_map(scene, 1.0, seed=7).map.num_polylines == m.num_polylines
     assert partial_map.thin_map(scene, 0.0, seed=7).map.num_polylines == 0
     assert half.tracks is scene.tracks
+
+
+def test_ensemble_averages_the_members_most_likely_trajectories() -> None:
+    from vectornet.data.cache import SampleStore
+    from vectornet.train.evaluate import evaluate_model
+
+    ensemble = _load("ensemble")
+    store = SampleStore.from_samples(vectorize_scenario(generate_scenario(1, 0), VectorizeConfig(targets="all")))
+    models = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        models.append(VectorNet(ModelConfig(hidden=16, global_width=16, decoder_hidden=16, modes=3)).eval())
+    trajectories, batches = ensemble.most_likely(models, store, batch_size=4)
+    assert trajectories.shape == (2, len(store), 30, 2)
+    alone = ensemble.metrics_of(trajectories[0], batches, 10.0)
+    reference = evaluate_model(models[0], store, batch_size=4).compute()
+    for name in ensemble.COLUMNS:
+        assert alone[name] == pytest.approx(reference[name], rel=1e-5)
+    mean = ensemble.metrics_of(trajectories.mean(0), batches, 10.0)
+    # The distance is convex, so the average's error is at most the members' mean error.
+    second = ensemble.metrics_of(trajectories[1], batches, 10.0)
+    assert mean["DE@3s"] <= (alone["DE@3s"] + second["DE@3s"]) / 2 + 1e-9
