@@ -66,7 +66,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     models = [load_model(path)[0].eval() for path in args.checkpoints]
     store = SampleStore.load(args.data)
     trajectories, batches = most_likely(models, store)
-    rows = [(str(path), metrics_of(t, batches, args.hz)) for path, t in zip(args.checkpoints, trajectories)]
+    rows = [(str(path), metrics_of(t, batches, args.hz))
+            for path, t in zip(args.checkpoints, trajectories, strict=True)]
     rows.append((f"mean of the {len(models)}", metrics_of(trajectories.mean(0), batches, args.hz)))
     print("| model | " + " | ".join(COLUMNS) + " |")
     print("|---|" + "---:|" * len(COLUMNS))
