@@ -178,7 +178,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     caches = None if args.train is None else args.train[0] if len(args.train) == 1 else list(args.train)
     for flag, key in ((caches, "data.train"), (args.val, "data.val"), (args.device, "train.device")):
         if flag is not None:
-            overrides.append(f"{key}={json.dumps(flag if isinstance(flag, list) else str(flag))}")
+            overrides.append(f"{key}={json.dumps(flag)}")
     saved = args.run_dir / "config.yaml"
     base = args.config if args.config is not None else (saved if args.resume and saved.is_file() else None)
     config = load_config(base, overrides)

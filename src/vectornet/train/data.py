@@ -76,21 +76,19 @@ def synthetic_store(num_scenarios: int, seed: int, config: VectorizeConfig) -> A
     )
 
 
-def load_store(path: str | Path) -> Any:
-    """Every shard of the preprocessed cache at ``path``."""
+def load_store(path: str | Path | list[str]) -> Any:
+    """Every shard of the preprocessed cache at ``path``; of several caches, concatenated in order."""
     from vectornet.data.cache import SampleStore
 
+    if isinstance(path, list):
+        return SampleStore.concatenate([SampleStore.load(Path(p)) for p in path])
     return SampleStore.load(Path(path))
 
 
 def build_stores(data: DataConfig) -> tuple[Any, Any | None]:
     """The training and (optional) validation stores described by the ``data`` section."""
     vcfg = data.vectorize_config()
-    if isinstance(data.train, list):
-        from vectornet.data.cache import SampleStore
-
-        train = SampleStore.concatenate([load_store(path) for path in data.train])
-    elif data.train is not None:
+    if data.train is not None:
         train = load_store(data.train)
     elif data.synthetic_train > 0:
         train = synthetic_store(data.synthetic_train, data.synthetic_seed, vcfg)
