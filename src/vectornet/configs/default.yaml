@@ -27,6 +27,8 @@ model:
   cv_residual: true      # beyond the paper: predict a correction to constant velocity
   history_skip: false    # beyond the paper: the decoder also reads the target's last 10 step velocities
   attention_logit_scale: null  # a number: learnable multiplier of the attention logits, initialised at it
+  lane_skip: 0           # beyond the paper: the decoder also reads the N map polylines nearest the target
+  agent_skip: 0          # beyond the paper: the decoder also reads the N other agents nearest the target
 train:
   epochs: 25
   batch_size: 64
@@ -38,7 +40,7 @@ train:
   grad_clip: null
   alpha: 1.0
   traj_nll: gaussian    # the paper's; laplace: beyond the paper, its mean is the spatial median
-  nll_beta: 0.0         # 0: the paper's Gaussian NLL; 0.5: beta-NLL (Gaussian only)
+  nll_beta: 0.0         # 0: the plain NLL (the paper's); in (0, 1]: beta-NLL, each step weighted by its scale
   mirror_prob: 0.0      # beyond the paper: mirror a training scene left-right with this probability
   ema_decay: 0.0        # beyond the paper: evaluate a moving average of the weights (e.g. 0.999); 0: off
   seed: 0

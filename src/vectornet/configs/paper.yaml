@@ -4,3 +4,5 @@ model:
   cv_residual: false
   history_skip: false
   attention_logit_scale: null
+  lane_skip: 0
+  agent_skip: 0

@@ -24,6 +24,7 @@ from vectornet.data.sample import Batch
 from vectornet.model.decoder import TrajectoryDecoder
 from vectornet.model.global_graph import ID_FEATURES, GlobalGraph, QueryLayout, SceneLayout, identifier_embedding
 from vectornet.model.kinematics import KINEMATIC_FEATURES, recent_velocities
+from vectornet.model.neighbours import EXTRA_PER_NEIGHBOUR, map_polylines, nearest_features, other_agents
 from vectornet.model.node_completion import NodeCompletionHead, sample_node_mask
 from vectornet.model.subgraph import PolylineSubgraph
 from vectornet.vectorize.features import NUM_FEATURES
@@ -49,8 +50,10 @@ class ModelConfig:
       (:mod:`vectornet.model.kinematics`), the speed trend a max-pooled polyline encodes least directly.
     * ``attention_logit_scale``: a learnable multiplier of the global graph's attention logits, initialised at this
       value (absorbable into ``P_Q``); without it the attention stayed uniform on Argoverse 1 (docs/model.md).
+    * ``lane_skip`` / ``agent_skip``: the decoder also reads the features of the ``lane_skip`` map polylines and
+      of the ``agent_skip`` other agents nearest the target (:mod:`vectornet.model.neighbours`); 0 is off.
 
-    :meth:`paper` returns the paper's model exactly (all four off).
+    :meth:`paper` returns the paper's model exactly (all of these off).
     """
 
     in_features: int = NUM_FEATURES
@@ -70,6 +73,8 @@ class ModelConfig:
     cv_residual: bool = True
     history_skip: bool = False
     attention_logit_scale: float | None = None
+    lane_skip: int = 0
+    agent_skip: int = 0
     hz: float = 10.0
 
     def __post_init__(self) -> None:
@@ -85,13 +90,18 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.mask_ratio must be in [0, 1], got {self.mask_ratio}")
         if self.node_loss_weight < 0.0:
             raise ValueError(f"ModelConfig.node_loss_weight must be >= 0, got {self.node_loss_weight}")
+        for name in ("lane_skip", "agent_skip"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"ModelConfig.{name} must be a non-negative integer, got {value!r}")
         if self.attention_logit_scale is not None and not self.attention_logit_scale > 0.0:
             raise ValueError(f"ModelConfig.attention_logit_scale must be > 0 or None, got {self.attention_logit_scale}")
 
     @classmethod
     def paper(cls, **changes: Any) -> ModelConfig:
         """The paper's model exactly: the decoder reads only the global-graph output, no constant-velocity prior."""
-        paper = {"target_skip": False, "cv_residual": False, "history_skip": False, "attention_logit_scale": None}
+        paper = {"target_skip": False, "cv_residual": False, "history_skip": False, "attention_logit_scale": None,
+                 "lane_skip": 0, "agent_skip": 0}
         return cls(**{**paper, **changes})
 
     def to_dict(self) -> dict[str, Any]:
@@ -136,7 +146,8 @@ class VectorNet(nn.Module):
             config.scaled_attention, config.attention_logit_scale,
         )
         decoder_in = (config.global_width + (config.hidden if config.target_skip else 0)
-                      + (KINEMATIC_FEATURES if config.history_skip else 0))
+                      + (KINEMATIC_FEATURES if config.history_skip else 0)
+                      + (config.lane_skip + config.agent_skip) * (config.hidden + EXTRA_PER_NEIGHBOUR))
         self.decoder = TrajectoryDecoder(decoder_in, config.decoder_hidden, config.future_steps, config.modes)
         self.node_head = (
             NodeCompletionHead(config.global_width, config.hidden, config.hidden) if config.node_completion else None
@@ -157,6 +168,8 @@ class VectorNet(nn.Module):
         num_scenes = batch.num_scenes
         polylines = F.normalize(self.subgraph(batch.vectors, batch.vector_polyline, batch.num_polylines), dim=1)
         layout = SceneLayout.build(batch.polyline_scene, batch.polyline_offsets)
+        # Read before node completion zeroes the masked rows: the decoder's inputs do not depend on the mask.
+        neighbours = self._neighbours(polylines, batch, layout)
         node_target: torch.Tensor | None = None
         if node_mask is None:
             queries = QueryLayout.targets(batch.target_polyline)
@@ -175,6 +188,7 @@ class VectorNet(nn.Module):
         if self.config.history_skip:
             kinematics = recent_velocities(batch.history, batch.history_valid, self.config.hz)
             target_features = torch.cat([target_features, kinematics.to(target_features.dtype)], dim=1)
+        target_features = torch.cat([target_features, *neighbours], dim=1)
         trajectories, log_scale, mode_logits = self.decoder(target_features)
         if self.config.cv_residual:
             trajectories = trajectories + constant_velocity(
@@ -185,6 +199,10 @@ class VectorNet(nn.Module):
         if masked_rows is not None and self.node_head is not None:
             node_pred = self.node_head(out[num_scenes:])
         return Prediction(trajectories, log_scale, mode_logits, attention, node_pred, node_target)
+
+    def _neighbours(self, polylines: torch.Tensor, batch: Batch, layout: SceneLayout) -> list[torch.Tensor]:
+        picks = ((self.config.lane_skip, map_polylines), (self.config.agent_skip, other_agents))
+        return [nearest_features(polylines, batch, layout, k, select(batch)) for k, select in picks if k]
 
     def _masked_rows(self, batch: Batch, node_mask: torch.Tensor) -> torch.Tensor:
         if self.node_head is None:
