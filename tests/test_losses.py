@@ -110,6 +110,29 @@ def test_beta_nll_of_one_gives_the_mean_a_scale_free_gradient() -> None:
     assert plain_scale.grad.abs().sum() < grads[1].abs().sum()
 
 
+def test_laplace_beta_of_one_gives_every_step_the_displacement_gradient() -> None:
+    future = torch.tensor([[[3.0, 4.0], [0.0, -2.0]]])
+    grads, losses = [], []
+    for log_scale in (-1.0, 2.5):
+        positions = torch.zeros(1, 1, 2, 2, requires_grad=True)
+        pred = prediction(positions, torch.tensor([[[log_scale, 0.5 * log_scale]]]))
+        loss = trajectory_loss(pred, future, torch.ones(1, 2, dtype=torch.bool), nll_beta=1.0, nll="laplace")
+        loss.backward()
+        assert positions.grad is not None
+        grads.append(positions.grad.clone())
+        losses.append(loss)
+    # Mean over 2 steps of the unit directions away from each step's target, whatever the scales.
+    expected = -0.5 * torch.tensor([[[[0.6, 0.8], [0.0, -1.0]]]])
+    torch.testing.assert_close(grads[0], expected)
+    torch.testing.assert_close(grads[1], expected)
+    # The scale is still fitted: its gradient vanishes at b = distance / 2, the Laplace NLL's optimum.
+    log_scale = torch.log(torch.tensor([[[2.5, 1.0]]])).requires_grad_()
+    trajectory_loss(prediction(torch.zeros(1, 1, 2, 2), log_scale), future, torch.ones(1, 2, dtype=torch.bool),
+                    nll_beta=1.0, nll="laplace").backward()
+    assert log_scale.grad is not None
+    torch.testing.assert_close(log_scale.grad, torch.zeros(1, 1, 2), atol=1e-6, rtol=0.0)
+
+
 def test_laplace_nll_is_a_normalised_density_whose_mean_gradient_has_unit_length() -> None:
     from vectornet.losses import laplace_nll
 
@@ -134,7 +157,7 @@ def test_laplace_nll_is_a_normalised_density_whose_mean_gradient_has_unit_length
     assert exact.grad is not None and torch.isfinite(exact.grad).all()
 
 
-def test_trajectory_loss_picks_the_nll_and_rejects_beta_with_laplace() -> None:
+def test_trajectory_loss_picks_the_nll() -> None:
     from vectornet.losses import laplace_nll
 
     torch.manual_seed(0)
@@ -142,7 +165,5 @@ def test_trajectory_loss_picks_the_nll_and_rejects_beta_with_laplace() -> None:
     valid = torch.ones(2, 4, dtype=torch.bool)
     got = trajectory_loss(prediction(traj, log_scale), future, valid, nll="laplace")
     torch.testing.assert_close(got, laplace_nll(traj[:, 0], log_scale[:, 0], future).mean())
-    with pytest.raises(ValueError, match="Gaussian NLL only"):
-        trajectory_loss(prediction(traj, log_scale), future, valid, nll_beta=0.5, nll="laplace")
     with pytest.raises(ValueError, match="unknown trajectory NLL"):
         trajectory_loss(prediction(traj, log_scale), future, valid, nll="cauchy")

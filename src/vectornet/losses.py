@@ -55,6 +55,9 @@ def laplace_nll(positions: torch.Tensor, log_scale: torch.Tensor, target: torch.
 
 
 TRAJECTORY_NLLS: Final = {"gaussian": gaussian_nll, "laplace": laplace_nll}
+# The power of the scale in each NLL's location-gradient denominator (σ² for the Gaussian, b for the Laplace):
+# β-NLL weights a step by scale^(power·β).
+_BETA_SCALE_POWER: Final = {"gaussian": 2.0, "laplace": 1.0}
 
 
 def trajectory_loss(
@@ -64,14 +67,15 @@ def trajectory_loss(
     """``L_traj``: winner-takes-all NLL over the valid steps plus the mode cross-entropy (K > 1).
 
     ``nll`` is the per-step density: ``"gaussian"`` (the paper's) or ``"laplace"`` (:func:`laplace_nll`, beyond
-    the paper). ``nll_beta > 0`` weights each step's Gaussian NLL by ``σ^(2β)`` without gradient (β-NLL, Seitzer
-    et al., ICLR 2022): the mean's gradient then scales as ``1/σ^(2-2β)`` instead of ``1/σ²``, so steps the model
-    is unsure of (the long horizons, early in training) still pull the mean. ``0`` is the paper's plain NLL.
+    the paper). ``nll_beta > 0`` weights each step's NLL by its scale to the power ``2β`` (Gaussian, ``σ^(2β)``)
+    or ``β`` (Laplace, ``b^β``) without gradient (β-NLL, Seitzer et al., ICLR 2022): the mean's gradient then
+    scales as ``1/σ^(2-2β)`` instead of ``1/σ²`` (``1/b^(1-β)`` instead of ``1/b``), so steps the model is unsure
+    of (the long horizons) still pull the mean. At ``β = 1`` the Gaussian's mean gets the squared error's gradient
+    and the Laplace's the displacement's (unit length): every step and target then weighs the same per metre of
+    error, as in ADE and DE@ts, while the scales are still fitted. ``0`` is the plain NLL (the paper's).
     """
     if nll not in TRAJECTORY_NLLS:
         raise ValueError(f"unknown trajectory NLL {nll!r}; expected one of {sorted(TRAJECTORY_NLLS)}")
-    if nll_beta and nll != "gaussian":
-        raise ValueError(f"nll_beta={nll_beta} is defined for the Gaussian NLL only, not {nll!r}")
     valid = future_valid.to(pred.trajectories.dtype)  # [B, T]
     steps = valid.sum()
     with torch.no_grad():
@@ -81,7 +85,7 @@ def trajectory_loss(
     log_scale = pred.log_scale[rows, best]
     per_step = TRAJECTORY_NLLS[nll](pred.trajectories[rows, best], log_scale, future)  # [B, T]
     if nll_beta:
-        per_step = per_step * torch.exp(2.0 * nll_beta * log_scale.detach())
+        per_step = per_step * torch.exp(_BETA_SCALE_POWER[nll] * nll_beta * log_scale.detach())
     loss = (per_step * valid).sum() / steps.clamp(min=1.0)
     if pred.mode_logits.shape[1] > 1:
         has_future = future_valid.any(1)

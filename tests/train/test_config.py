@@ -63,7 +63,8 @@ def test_file_then_set_overrides(tmp_path: Path) -> None:
         (["train.traj_nll=cauchy"], "train.traj_nll"),
         (["data.train=[]"], "non-empty list"),
         (["data.train=[a, 3]"], r"data\.train"),
-        (["train.traj_nll=laplace", "train.nll_beta=0.5"], "nll_beta"),
+        (["train.nll_beta=1.5"], "nll_beta"),
+        (["train.nll_beta=-0.5"], "nll_beta"),
     ],
 )
 def test_bad_overrides_name_the_key(overrides: list[str], needle: str) -> None:

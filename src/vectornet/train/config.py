@@ -79,7 +79,8 @@ class TrainConfig:
         alpha: weight of the node-completion loss (paper eq. 5).
         traj_nll: the trajectory loss's per-step density: "gaussian" (the paper's) or "laplace" (beyond the
             paper: its mean is the spatial median, the minimiser of the displacement metrics; :mod:`vectornet.losses`).
-        nll_beta: β of the β-NLL trajectory loss (Gaussian only); 0 is the paper's plain Gaussian NLL.
+        nll_beta: β of the β-NLL trajectory loss (either density, :func:`vectornet.losses.trajectory_loss`); 0 is the
+            plain NLL (the paper's).
         mirror_prob: probability that a training scene is mirrored left-right in its target frame
             (:mod:`vectornet.data.augment`, beyond the paper); 0 disables the augmentation.
         ema_decay: beyond the paper: validate, checkpoint and evaluate an exponential moving average of the
@@ -119,8 +120,8 @@ class TrainConfig:
             raise ConfigError(f"train.mirror_prob must be in [0, 1], got {self.mirror_prob}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ConfigError(f"train.ema_decay must be in [0, 1), got {self.ema_decay}")
-        if self.nll_beta and self.traj_nll != "gaussian":
-            raise ConfigError(f"train.nll_beta={self.nll_beta} applies to train.traj_nll=gaussian only")
+        if not 0.0 <= self.nll_beta <= 1.0:
+            raise ConfigError(f"train.nll_beta must be in [0, 1], got {self.nll_beta}")
 
 
 @dataclass(frozen=True)
