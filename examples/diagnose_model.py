@@ -12,7 +12,10 @@ Prints, for the validation store:
   and the mean share of the weight on map polylines;
 * the DE@3s error split along and across the target's true final heading;
 * DE@3s of the model and of constant velocity, split by how far the true 3 s endpoint lies from the nearest map
-  vector point the model sees (a map that does not cover the future cannot help there);
+  vector point the model sees (a map that does not cover the future cannot help there), by how far the target
+  turns (the true 3 s endpoint's bearing in the target frame) and by how much its speed changes (the true
+  speed over the last future second minus the speed over the last history second), each bin with its share of
+  the model's total error;
 * with ``--train``, DE@3s of the model and of constant velocity on a seeded subset of the training store, to
   tell underfitting from overfitting.
 
@@ -37,6 +40,8 @@ from vectornet.train.evaluate import evaluate_constant_velocity, evaluate_model
 from vectornet.vectorize.features import NUM_OBJECT_TYPES, X_END, X_START, Y_END, Y_START
 
 COVERAGE_BINS_M: Final = (0.0, 1.0, 2.0, 5.0, float("inf"))
+TURN_BINS_DEG: Final = (0.0, 10.0, 30.0, 60.0, float("inf"))
+SPEED_CHANGE_BINS_MPS: Final = (-float("inf"), -3.0, -1.0, 1.0, 3.0, float("inf"))
 
 
 def attention_summary(model: Any, batch: Batch) -> dict[str, float]:
@@ -79,8 +84,32 @@ def longitudinal_lateral(error: torch.Tensor, future: torch.Tensor) -> tuple[tor
     return along, across
 
 
+def turn_and_speed_change(batch: Batch, hz: float = 10.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(|bearing| of the true 3 s endpoint in degrees, speed change in m/s)`` per target (full 1 s windows)."""
+    end = batch.future[:, -1]
+    bearing = torch.rad2deg(torch.atan2(end[:, 1], end[:, 0])).abs()
+    second = int(hz)
+    speed_before = torch.linalg.vector_norm(batch.history[:, -1] - batch.history[:, -1 - second], dim=1)
+    speed_after = torch.linalg.vector_norm(batch.future[:, -1] - batch.future[:, -1 - second], dim=1)
+    return bearing, (speed_after - speed_before) * (hz / second)
+
+
+def print_split(label: str, unit: str, values: torch.Tensor, bins: tuple[float, ...],
+                model_error: torch.Tensor, baseline_error: torch.Tensor) -> None:
+    """DE@3s of the model and the baseline per bin of ``values``, with the bin's share of the model's error."""
+    total = float(model_error.sum())
+    for low, high in itertools.pairwise(bins):
+        rows = (values >= low) & (values < high)
+        if not bool(rows.any()):
+            continue
+        share = float(model_error[rows].sum()) / total
+        print(f"{label} {low:g} to {high:g} {unit}: {int(rows.sum())} targets, {share:.0%} of the error, "
+              f"DE@3s model {float(model_error[rows].mean()):.2f}, constant velocity "
+              f"{float(baseline_error[rows].mean()):.2f}")
+
+
 def main() -> None:
-    """Parse the arguments and print the three diagnostics."""
+    """Parse the arguments and print the diagnostics."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--checkpoint", type=Path, required=True)
     parser.add_argument("--val", type=Path, required=True, help="validation cache")
@@ -102,12 +131,11 @@ def main() -> None:
     along, across = longitudinal_lateral(predicted - batch.future[:, -1], batch.future)
     print(f"DE@3s {float(model_error.mean()):.2f}: mean |longitudinal| {float(along.abs().mean()):.2f}, "
           f"mean |lateral| {float(across.abs().mean()):.2f} (along / across the true final heading)")
-    coverage = endpoint_coverage(batch)
-    for low, high in itertools.pairwise(COVERAGE_BINS_M):
-        rows = (coverage >= low) & (coverage < high)
-        print(f"3 s endpoint {low:g}-{high:g} m from the nearest map point: {int(rows.sum())} targets, "
-              f"DE@3s model {float(model_error[rows].mean()):.2f}, constant velocity "
-              f"{float(baseline_error[rows].mean()):.2f}")
+    print_split("3 s endpoint from the nearest map point", "m", endpoint_coverage(batch), COVERAGE_BINS_M,
+                model_error, baseline_error)
+    bearing, speed_change = turn_and_speed_change(batch)
+    print_split("turn (bearing of the 3 s endpoint)", "deg", bearing, TURN_BINS_DEG, model_error, baseline_error)
+    print_split("speed change", "m/s", speed_change, SPEED_CHANGE_BINS_MPS, model_error, baseline_error)
 
     if args.train is not None:
         train = SampleStore.load(args.train)

@@ -72,6 +72,28 @@ def test_longitudinal_lateral_split(diagnose: ModuleType) -> None:
     torch.testing.assert_close(across.abs(), torch.tensor([1.0, 2.0]))
 
 
+def test_turn_and_speed_change(diagnose: ModuleType) -> None:
+    batch = collate(vectorize_scenario(generate_scenario(1, 0), VectorizeConfig(targets="all")))
+    steps = torch.arange(1, batch.future.shape[1] + 1, dtype=torch.float32)
+    history = torch.zeros_like(batch.history)
+    history[:, :, 0] = torch.arange(-batch.history.shape[1] + 1, 1, dtype=torch.float32)  # 10 m/s along +x
+    future = torch.zeros_like(batch.future)
+    future[0, :, 0] = future[0, :, 1] = 2.0 * steps  # 20*sqrt(2) m/s at 45 degrees
+    future[1:, :, 0] = steps * 0.5  # 5 m/s straight ahead
+    bearing, change = diagnose.turn_and_speed_change(dataclasses.replace(batch, history=history, future=future))
+    torch.testing.assert_close(bearing[:2], torch.tensor([45.0, 0.0]))
+    torch.testing.assert_close(change[:2], torch.tensor([20.0 * 2**0.5 - 10.0, -5.0]))
+
+
+def test_print_split_reports_counts_shares_and_means(diagnose: ModuleType, capsys: pytest.CaptureFixture[str]) -> None:
+    values = torch.tensor([0.5, 1.5, 1.7, 9.0])
+    model_error, baseline_error = torch.tensor([1.0, 2.0, 4.0, 3.0]), torch.tensor([2.0, 2.0, 2.0, 2.0])
+    diagnose.print_split("x", "m", values, (0.0, 1.0, 2.0, 5.0, float("inf")), model_error, baseline_error)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[1] == "x 1 to 2 m: 2 targets, 60% of the error, DE@3s model 3.00, constant velocity 2.00"
+    assert len(lines) == 3  # the empty 2-5 m bin is left out
+
+
 @pytest.fixture(scope="module")
 def compare_maps() -> ModuleType:
     return _load("compare_maps")
