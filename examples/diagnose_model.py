@@ -133,7 +133,7 @@ def main() -> None:
           f"mean |lateral| {float(across.abs().mean()):.2f} (along / across the true final heading)")
     print_split("3 s endpoint from the nearest map point", "m", endpoint_coverage(batch), COVERAGE_BINS_M,
                 model_error, baseline_error)
-    bearing, speed_change = turn_and_speed_change(batch)
+    bearing, speed_change = turn_and_speed_change(batch, model.config.hz)
     print_split("turn (bearing of the 3 s endpoint)", "deg", bearing, TURN_BINS_DEG, model_error, baseline_error)
     print_split("speed change", "m/s", speed_change, SPEED_CHANGE_BINS_MPS, model_error, baseline_error)
 

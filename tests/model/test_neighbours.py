@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -62,6 +63,10 @@ def _layout(batch: Batch) -> SceneLayout:
     return SceneLayout.build(batch.polyline_scene, batch.polyline_offsets)
 
 
+def _nearest(batch: Batch, k: int, candidates: Callable[[Batch], torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    return nearest_polylines(polyline_distances(batch), batch.polyline_offsets, _layout(batch), k, candidates(batch))
+
+
 @settings(max_examples=40, deadline=None)
 @given(angle=st.floats(-math.pi, math.pi), seed=st.integers(0, 2**16))
 def test_selection_is_invariant_to_rotating_the_scene_about_the_target(angle: float, seed: int) -> None:
@@ -76,8 +81,8 @@ def test_selection_is_invariant_to_rotating_the_scene_about_the_target(angle: fl
     rotated = dataclasses.replace(batch, vectors=vectors)
     torch.testing.assert_close(polyline_distances(rotated), polyline_distances(batch), atol=1e-4, rtol=1e-5)
     for candidates in (map_polylines, other_agents):
-        a, _ = nearest_polylines(batch, _layout(batch), 2, candidates(batch))
-        b, _ = nearest_polylines(rotated, _layout(rotated), 2, candidates(rotated))
+        a, _ = _nearest(batch, 2, candidates)
+        b, _ = _nearest(rotated, 2, candidates)
         assert sorted(a.tolist()[0]) == sorted(b.tolist()[0])
 
 
@@ -89,18 +94,18 @@ def test_candidates_are_the_map_or_the_agents_other_than_the_target() -> None:
 
 def test_nearest_polylines_stay_in_their_scene_sort_by_distance_and_pad() -> None:
     batch = _batch()
-    index, distance = nearest_polylines(batch, _layout(batch), 3, map_polylines(batch))
+    index, distance = _nearest(batch, 3, map_polylines)
     assert index.tolist() == [[2, 1, 3], [5, -1, -1]]
     torch.testing.assert_close(distance[0], torch.tensor([math.sqrt(2.0), 5.0, 9.0]))
     assert distance[1, 0].item() == pytest.approx(4.0)
     assert torch.isinf(distance[1, 1:]).all()
-    agents, _ = nearest_polylines(batch, _layout(batch), 1, other_agents(batch))
+    agents, _ = _nearest(batch, 1, other_agents)
     assert agents.tolist() == [[-1], [6]]
 
 
 def test_more_slots_than_polylines_pad_to_k() -> None:
     batch = _batch()
-    index, _ = nearest_polylines(batch, _layout(batch), 6, map_polylines(batch))
+    index, _ = _nearest(batch, 6, map_polylines)
     assert index.shape == (2, 6)
     assert index[1].tolist() == [5, -1, -1, -1, -1, -1]
 
@@ -108,7 +113,8 @@ def test_more_slots_than_polylines_pad_to_k() -> None:
 def test_features_carry_the_polyline_its_distance_and_a_flag() -> None:
     batch = _batch()
     polylines = torch.arange(batch.num_polylines, dtype=torch.float32).unsqueeze(1).repeat(1, 3) + 1.0
-    out = nearest_features(polylines, batch, _layout(batch), 2, map_polylines(batch))
+    out = nearest_features(polylines, polyline_distances(batch), batch.polyline_offsets, _layout(batch), 2,
+                           map_polylines(batch))
     out = out.view(2, 2, 3 + EXTRA_PER_NEIGHBOUR)
     torch.testing.assert_close(out[0, 0], torch.tensor([3.0, 3.0, 3.0, math.sqrt(2.0) / DISTANCE_SCALE_M, 1.0]))
     torch.testing.assert_close(out[1, 0], torch.tensor([6.0, 6.0, 6.0, 4.0 / DISTANCE_SCALE_M, 1.0]))

@@ -53,21 +53,28 @@ def other_agents(batch: Batch) -> torch.Tensor:
 
 
 def nearest_polylines(
-    batch: Batch, layout: SceneLayout, k: int, candidates: torch.Tensor
+    distance: torch.Tensor, offsets: torch.Tensor, layout: SceneLayout, k: int, candidates: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Each scene's ``k`` candidate polylines nearest its origin.
+
+    Args:
+        distance: ``[sum P]`` :func:`polyline_distances`.
+        offsets: the batch's ``polyline_offsets``.
+        layout: the batch's scene layout.
+        k: polylines per scene.
+        candidates: ``[sum P]`` bool, the polylines that may be chosen.
 
     Returns:
         ``(index [B, k], distance [B, k])``: global polyline indices, nearest first, and their distances; a scene
         with fewer than ``k`` candidates has ``-1`` and ``inf`` in its missing slots.
     """
-    distance = polyline_distances(batch).masked_fill(~candidates, float("inf"))
+    distance = distance.masked_fill(~candidates, float("inf"))
     dense = distance.new_full((layout.num_scenes * layout.max_polylines,), float("inf"))
     dense = dense.index_copy(0, layout.flat, distance).view(layout.num_scenes, layout.max_polylines)
     take = min(k, layout.max_polylines)
     negated, position = torch.topk(-dense, take, dim=1)
     nearest = -negated
-    index = (position + batch.polyline_offsets[:-1].unsqueeze(1)).masked_fill(torch.isinf(nearest), -1)
+    index = (position + offsets[:-1].unsqueeze(1)).masked_fill(torch.isinf(nearest), -1)
     if take < k:
         pad = k - take
         index = torch.cat([index, index.new_full((layout.num_scenes, pad), -1)], dim=1)
@@ -76,10 +83,11 @@ def nearest_polylines(
 
 
 def nearest_features(
-    polylines: torch.Tensor, batch: Batch, layout: SceneLayout, k: int, candidates: torch.Tensor
+    polylines: torch.Tensor, distance: torch.Tensor, offsets: torch.Tensor, layout: SceneLayout, k: int,
+    candidates: torch.Tensor,
 ) -> torch.Tensor:
     """``[B, k * (D + EXTRA_PER_NEIGHBOUR)]``: the nearest candidates' features ``[B, k, D]``, distance and flag."""
-    index, distance = nearest_polylines(batch, layout, k, candidates)
+    index, distance = nearest_polylines(distance, offsets, layout, k, candidates)
     present = index >= 0
     features = polylines.index_select(0, index.clamp(min=0).reshape(-1)).view(*index.shape, -1)
     features = features * present.unsqueeze(-1).to(features.dtype)

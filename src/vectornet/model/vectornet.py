@@ -24,7 +24,13 @@ from vectornet.data.sample import Batch
 from vectornet.model.decoder import TrajectoryDecoder
 from vectornet.model.global_graph import ID_FEATURES, GlobalGraph, QueryLayout, SceneLayout, identifier_embedding
 from vectornet.model.kinematics import KINEMATIC_FEATURES, recent_velocities
-from vectornet.model.neighbours import EXTRA_PER_NEIGHBOUR, map_polylines, nearest_features, other_agents
+from vectornet.model.neighbours import (
+    EXTRA_PER_NEIGHBOUR,
+    map_polylines,
+    nearest_features,
+    other_agents,
+    polyline_distances,
+)
 from vectornet.model.node_completion import NodeCompletionHead, sample_node_mask
 from vectornet.model.subgraph import PolylineSubgraph
 from vectornet.vectorize.features import NUM_FEATURES
@@ -201,8 +207,13 @@ class VectorNet(nn.Module):
         return Prediction(trajectories, log_scale, mode_logits, attention, node_pred, node_target)
 
     def _neighbours(self, polylines: torch.Tensor, batch: Batch, layout: SceneLayout) -> list[torch.Tensor]:
-        picks = ((self.config.lane_skip, map_polylines), (self.config.agent_skip, other_agents))
-        return [nearest_features(polylines, batch, layout, k, select(batch)) for k, select in picks if k]
+        picks = [(k, select) for k, select in ((self.config.lane_skip, map_polylines),
+                                               (self.config.agent_skip, other_agents)) if k]
+        if not picks:
+            return []
+        distance = polyline_distances(batch)
+        return [nearest_features(polylines, distance, batch.polyline_offsets, layout, k, select(batch))
+                for k, select in picks]
 
     def _masked_rows(self, batch: Batch, node_mask: torch.Tensor) -> torch.Tensor:
         if self.node_head is None:
