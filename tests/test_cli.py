@@ -111,3 +111,9 @@ def test_train_on_several_caches(tmp_path: Path) -> None:
                "--set", "train.epochs=1", "--set", "train.tensorboard=false", "--set", "train.progress=false"])
     assert rc == 0
     assert yaml.safe_load((run / "config.yaml").read_text())["data"]["train"] == caches
+    weighted = tmp_path / "weighted"
+    rc = main(["-q", "train", "--train", *caches, "--train-weights", "1", "0.5", "--run-dir", str(weighted),
+               "--device", "cpu", *TINY_MODEL, "--set", "train.epochs=1", "--set", "train.tensorboard=false",
+               "--set", "train.progress=false"])
+    assert rc == 0
+    assert yaml.safe_load((weighted / "config.yaml").read_text())["data"]["train_weights"] == [1.0, 0.5]

@@ -23,6 +23,8 @@ _TRAIN_EXAMPLES: Final = """examples:
   vectornet train --config my.yaml --set train.batch_size=128 --set model.hidden=128 --run-dir runs/wide
   # continue an interrupted run (same result as an uninterrupted one)
   vectornet train --run-dir runs/av1 --resume
+  # two caches, the second weighed at 0.25: a fresh random quarter of its samples every epoch
+  vectornet train --train caches/av1-train caches/av1-train-focal-windows --train-weights 1 0.25 --run-dir runs/w
   # synthetic scenes generated in memory, no dataset needed
   vectornet train --set data.synthetic_train=2000 --set data.synthetic_val=200 --run-dir runs/synth
   # several GPUs / machines: see docs/training.md
@@ -114,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt with RUN_DIR/config.yaml")
     p.add_argument("--train", type=str, nargs="+",
                    help="training cache directory, or several whose samples are concatenated (sets data.train)")
+    p.add_argument("--train-weights", type=float, nargs="+", metavar="W",
+                   help="one weight per --train cache: W takes floor(W) copies of it plus a fresh random "
+                        "W - floor(W) of its samples each epoch (sets data.train_weights)")
     p.add_argument("--val", type=str, help="validation cache directory (sets data.val)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="sets train.device")
 
@@ -176,7 +181,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     overrides = list(args.overrides)
     caches = None if args.train is None else args.train[0] if len(args.train) == 1 else list(args.train)
-    for flag, key in ((caches, "data.train"), (args.val, "data.val"), (args.device, "train.device")):
+    for flag, key in ((caches, "data.train"), (args.train_weights, "data.train_weights"), (args.val, "data.val"),
+                      (args.device, "train.device")):
         if flag is not None:
             overrides.append(f"{key}={json.dumps(flag)}")
     saved = args.run_dir / "config.yaml"

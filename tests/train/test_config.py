@@ -65,6 +65,11 @@ def test_file_then_set_overrides(tmp_path: Path) -> None:
         (["data.train=[a, 3]"], r"data\.train"),
         (["train.nll_beta=1.5"], "nll_beta"),
         (["train.nll_beta=-0.5"], "nll_beta"),
+        (["data.train=[a, b]", "data.train_weights=[1]"], r"1 weights for 2 data\.train"),
+        (["data.train_weights=[1]"], r"for 0 data\.train"),
+        (["data.train=[a, b]", "data.train_weights=[1, -0.5]"], "train_weights must be"),
+        (["data.train=[a, b]", "data.train_weights=[0, 0]"], "not all 0"),
+        (["data.train=a", "data.train_weights=[.nan]"], "train_weights must be"),
     ],
 )
 def test_bad_overrides_name_the_key(overrides: list[str], needle: str) -> None:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vectornet.train.config import DataConfig
-from vectornet.train.data import build_stores, epoch_permutation
+from vectornet.train.data import EpochOrder, build_stores, epoch_permutation
 from vectornet.vectorize.features import NUM_OBJECT_TYPES
 
 
@@ -22,12 +22,12 @@ def _kinds(store: object) -> tuple[int, int]:
 @pytest.mark.parametrize(("include_map", "include_agents"), [(True, True), (True, False), (False, False)])
 def test_synthetic_stores_follow_the_context_switches(include_map: bool, include_agents: bool) -> None:
     data = DataConfig(synthetic_train=3, synthetic_val=1, include_map=include_map, include_agents=include_agents)
-    train, val = build_stores(data)
+    train, val, _ = build_stores(data)
     assert val is not None and len(train) > 0
     on_map, agents = _kinds(train)
     assert (on_map > 0) == include_map
     assert (agents > 0) == include_agents
-    full, _ = build_stores(DataConfig(synthetic_train=3))
+    full, _, _ = build_stores(DataConfig(synthetic_train=3))
     assert len(train) == len(full)  # the same targets, only their context differs
 
 
@@ -55,8 +55,49 @@ def test_a_list_of_training_caches_is_concatenated_in_order(tmp_path: Path) -> N
     paths = [str(tmp_path / "c0"), str(tmp_path / "c1")]
     config = load_config(None, [f"data.train={json.dumps(paths)}"])
     assert config.data.train == paths
-    train, _ = build_stores(config.data)
+    train, _, _ = build_stores(config.data)
     assert len(train) == len(parts[0]) + len(parts[1])
     np.testing.assert_array_equal(train.scenario_ids, np.concatenate([p.scenario_ids for p in parts]))
-    one, _ = build_stores(DataConfig(train=paths[1]))
+    one, _, _ = build_stores(DataConfig(train=paths[1]))
     assert len(one) == len(parts[1])
+
+
+def test_an_unweighted_epoch_order_is_the_epoch_permutation() -> None:
+    np.testing.assert_array_equal(EpochOrder((30, 20))(seed=4, epoch=1), epoch_permutation(50, seed=4, epoch=1))
+
+
+def test_weighted_epoch_order_takes_copies_and_a_fresh_fraction_of_each_part() -> None:
+    order = EpochOrder((10, 20, 8), (2.0, 0.25, 0.0))
+    first = order(seed=1, epoch=0)
+    counts = np.bincount(first, minlength=38)
+    assert (counts[:10] == 2).all()  # two full copies
+    assert (counts[10:30] <= 1).all() and counts[10:30].sum() == 5  # a quarter, drawn without replacement
+    assert (counts[30:] == 0).all()  # weight 0 leaves the part out
+    np.testing.assert_array_equal(first, order(seed=1, epoch=0))  # replayed exactly on resume
+    drawn = [frozenset(order(seed=1, epoch=e)[order(seed=1, epoch=e) >= 10].tolist()) for e in range(4)]
+    assert len(set(drawn)) > 1  # each epoch draws its own subset
+    assert not np.array_equal(np.sort(first), first)  # shuffled, not part by part
+
+
+def test_weights_that_select_nothing_are_an_error() -> None:
+    with pytest.raises(ValueError, match="select no sample"):
+        EpochOrder((10,), (0.01,))(seed=0, epoch=0)
+    with pytest.raises(ValueError, match="1 weights for 2 parts"):
+        EpochOrder((10, 3), (1.0,))
+
+
+def test_build_stores_orders_by_the_caches_sizes_and_weights(tmp_path: Path) -> None:
+    from vectornet.train.data import synthetic_store
+    from vectornet.vectorize.config import VectorizeConfig
+
+    sizes = []
+    for i, seed in enumerate((0, 1)):
+        part = synthetic_store(2, seed, VectorizeConfig(targets="all"))
+        (tmp_path / f"c{i}").mkdir()
+        part.save(tmp_path / f"c{i}" / "part-00000.npz")
+        sizes.append(len(part))
+    paths = [str(tmp_path / "c0"), str(tmp_path / "c1")]
+    train, _, order = build_stores(DataConfig(train=paths, train_weights=[1.0, 0.0]))
+    assert order == EpochOrder(tuple(sizes), (1.0, 0.0))
+    assert sorted(order(seed=0, epoch=0).tolist()) == list(range(sizes[0]))
+    assert len(train) == sum(sizes)

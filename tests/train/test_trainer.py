@@ -137,3 +137,14 @@ def test_an_empty_training_store_is_an_error(tmp_path: Path, tiny_stores: Stores
     with pytest.raises(ValueError, match="no training samples"):
         train(make_config(epochs=1), tmp_path / "run", train_store=empty, val_store=val_store)
     assert not (tmp_path / "run" / LAST).exists()
+
+
+def test_train_weights_need_the_caches_they_weigh(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
+    from dataclasses import replace
+
+    from vectornet.train.config import DataConfig
+
+    config = make_config(epochs=1)
+    config = replace(config, data=DataConfig(train="some-cache", train_weights=[0.5]))
+    with pytest.raises(ValueError, match=r"train_weights weighs the data\.train caches"):
+        train(config, tmp_path / "run", train_store=tiny_stores[0], val_store=tiny_stores[1])

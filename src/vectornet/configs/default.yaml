@@ -1,7 +1,8 @@
 # Default VectorNet run configuration (paper §3-4). Any key can be overridden with
 # `--config FILE` (only the keys that change) and `--set section.key=value`.
 data:
-  train: null            # preprocessed cache directory (vectornet preprocess --output ...)
+  train: null            # preprocessed cache directory (vectornet preprocess --output ...), or a list of them
+  train_weights: null    # one per train cache: w = floor(w) copies + a fresh random (w - floor(w)) each epoch
   val: null              # validation cache directory; null trains without validation
   synthetic_train: 0     # with train: null, generate this many synthetic scenes in memory
   synthetic_val: 0

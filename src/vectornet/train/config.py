@@ -37,6 +37,9 @@ class DataConfig:
     Attributes:
         train: preprocessed cache directory of the training samples (``vectornet preprocess`` output), or a
             list of them, concatenated in order (e.g. caches of several time windows of the same scenarios).
+        train_weights: how much each ``train`` cache weighs per epoch, one number per cache: a weight ``w``
+            takes ``floor(w)`` full copies of the cache plus a fresh random ``w - floor(w)`` of its samples
+            each epoch (drawn from the seed and the epoch); 0 leaves the cache out. None: every cache once.
         val: preprocessed cache directory of the validation samples; None trains without validation.
         synthetic_train: when ``train`` is None, generate this many synthetic scenes in memory instead.
         synthetic_val: synthetic validation scenes generated in memory when ``val`` is None.
@@ -49,6 +52,7 @@ class DataConfig:
     """
 
     train: str | list[str] | None = None
+    train_weights: list[float] | None = None
     val: str | None = None
     synthetic_train: int = 0
     synthetic_val: int = 0
@@ -57,6 +61,16 @@ class DataConfig:
     hz: float = 10.0
     include_map: bool = True
     include_agents: bool = True
+
+    def __post_init__(self) -> None:
+        if self.train_weights is None:
+            return
+        caches = 0 if self.train is None else 1 if isinstance(self.train, str) else len(self.train)
+        if len(self.train_weights) != caches:
+            raise ConfigError(f"data.train_weights has {len(self.train_weights)} weights for {caches} data.train "
+                              f"cache(s); give one weight per cache")
+        if any(not w >= 0.0 or w == float("inf") for w in self.train_weights) or not any(self.train_weights):
+            raise ConfigError(f"data.train_weights must be finite, >= 0 and not all 0, got {self.train_weights}")
 
     def vectorize_config(self) -> VectorizeConfig:
         """The vectorization used for in-memory (synthetic) scenes."""

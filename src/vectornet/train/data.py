@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -76,22 +78,36 @@ def synthetic_store(num_scenarios: int, seed: int, config: VectorizeConfig) -> A
     )
 
 
-def load_store(path: str | Path | list[str]) -> Any:
-    """Every shard of the preprocessed cache at ``path``; of several caches, concatenated in order."""
+def _load_caches(paths: Sequence[str | Path]) -> tuple[Any, list[int]]:
+    """The caches at ``paths`` concatenated in order, and how many samples each gave."""
     from vectornet.data.cache import SampleStore
 
-    if isinstance(path, list):
-        return SampleStore.concatenate([SampleStore.load(Path(p)) for p in path])
-    return SampleStore.load(Path(path))
+    parts = [SampleStore.load(Path(p)) for p in paths]
+    return SampleStore.concatenate(parts), [len(part) for part in parts]
 
 
-def build_stores(data: DataConfig) -> tuple[Any, Any | None]:
+def load_store(path: str | Path | list[str]) -> Any:
+    """Every shard of the preprocessed cache at ``path``; of several caches, concatenated in order."""
+    return _load_caches(path if isinstance(path, list) else [path])[0]
+
+
+class Stores(NamedTuple):
+    """What :func:`build_stores` gives: the training store, the validation store and the training epochs' order."""
+
+    train: Any
+    val: Any | None
+    order: EpochOrder
+
+
+def build_stores(data: DataConfig) -> Stores:
     """The training and (optional) validation stores described by the ``data`` section."""
     vcfg = data.vectorize_config()
     if data.train is not None:
-        train = load_store(data.train)
+        train, sizes = _load_caches(data.train if isinstance(data.train, list) else [data.train])
+        order = EpochOrder(tuple(sizes), None if data.train_weights is None else tuple(data.train_weights))
     elif data.synthetic_train > 0:
         train = synthetic_store(data.synthetic_train, data.synthetic_seed, vcfg)
+        order = EpochOrder((len(train),))
     else:
         raise ValueError("no training data: set data.train to a preprocessed cache or data.synthetic_train > 0")
     if data.val is not None:
@@ -100,7 +116,7 @@ def build_stores(data: DataConfig) -> tuple[Any, Any | None]:
         val = synthetic_store(data.synthetic_val, data.synthetic_seed + 1, vcfg)
     else:
         val = None
-    return train, val
+    return Stores(train, val, order)
 
 
 def _seed_int(*parts: int) -> int:
@@ -111,6 +127,43 @@ def _seed_int(*parts: int) -> int:
 def epoch_permutation(num_samples: int, seed: int, epoch: int) -> I64:
     """The epoch's sample order, a pure function of (seed, epoch) so a resumed run replays it exactly."""
     return np.random.default_rng([seed, epoch]).permutation(num_samples).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class EpochOrder:
+    """Which training samples an epoch visits, in which order: the store's parts (caches) and their weights.
+
+    Without weights an epoch is a permutation of every sample (:func:`epoch_permutation`). With them, part
+    ``i`` of ``sizes[i]`` samples at weight ``w`` gives ``floor(w)`` copies of all its samples plus a random
+    ``round((w - floor(w)) * sizes[i])`` of them, a fresh draw each epoch, then the whole is shuffled; both
+    draws are pure functions of (seed, epoch), so a resumed run replays them.
+    """
+
+    sizes: tuple[int, ...]
+    weights: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.weights is not None and len(self.weights) != len(self.sizes):
+            raise ValueError(f"{len(self.weights)} weights for {len(self.sizes)} parts")
+
+    def __call__(self, seed: int, epoch: int) -> I64:
+        """The indices into the concatenated store that epoch ``epoch`` visits, in order."""
+        total = sum(self.sizes)
+        if self.weights is None:
+            return epoch_permutation(total, seed, epoch)
+        rng = np.random.default_rng([seed, epoch, 1])
+        chosen: list[I64] = []
+        for start, size, weight in zip(np.cumsum((0, *self.sizes[:-1])), self.sizes, self.weights, strict=True):
+            copies = math.floor(weight)
+            part = np.arange(start, start + size, dtype=np.int64)
+            chosen.extend([part] * copies)
+            extra = round((weight - copies) * size)
+            if extra:
+                chosen.append(np.sort(rng.choice(part, size=extra, replace=False)))
+        if not chosen:
+            raise ValueError(f"the weights {self.weights} select no sample of parts of sizes {self.sizes}")
+        visited = np.concatenate(chosen)
+        return visited[epoch_permutation(visited.size, seed, epoch)]
 
 
 def step_seed(seed: int, epoch: int, step: int, rank: int) -> int:

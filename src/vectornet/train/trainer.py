@@ -26,7 +26,7 @@ from tqdm import tqdm
 from vectornet.data.augment import mirror_scenes, random_flips
 from vectornet.train.checkpoint import check_model_config, load_checkpoint, load_model_state, save_checkpoint
 from vectornet.train.config import RunConfig
-from vectornet.train.data import augment_seed, epoch_permutation, prefetch_batches, rank_steps, step_seed
+from vectornet.train.data import EpochOrder, augment_seed, prefetch_batches, rank_steps, step_seed
 from vectornet.train.distributed import (
     DistContext,
     all_reduce_sum,
@@ -200,8 +200,12 @@ def train(
         if train_store is None:
             from vectornet.train.data import build_stores
 
-            train_store, built_val = build_stores(config.data)
+            train_store, built_val, order_of = build_stores(config.data)
             val_store = val_store if val_store is not None else built_val
+        elif config.data.train_weights is not None:
+            raise ValueError("data.train_weights weighs the data.train caches: pass no train_store with it")
+        else:
+            order_of = EpochOrder((len(train_store),))
         if len(train_store) == 0:
             # Otherwise every epoch would run zero steps and the run would "finish" with an untrained model.
             raise ValueError("no training samples: the training store is empty")
@@ -244,7 +248,7 @@ def train(
             for epoch in range(start_epoch, tc.epochs):
                 epoch_start = time.perf_counter()
                 lr = float(optimizer.param_groups[0]["lr"])
-                order = epoch_permutation(len(train_store), tc.seed, epoch)
+                order = order_of(tc.seed, epoch)
                 steps = rank_steps(order, tc.batch_size, ctx.rank, ctx.world_size)
                 sums = torch.zeros(3, dtype=torch.float64, device=device)
                 model.train()
