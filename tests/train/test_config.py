@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import pytest
@@ -109,3 +109,10 @@ def test_shipped_configs_give_the_default_and_the_papers_model() -> None:
     paper = Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs" / "paper.yaml"
     assert load_config().model_config() == ModelConfig()
     assert load_config(paper).model_config() == ModelConfig.paper()
+
+
+def test_the_argoverse1_recipe_changes_only_the_loss_and_node_completion() -> None:
+    recipe = load_config(Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs" / "argoverse1.yaml")
+    assert recipe.model_config() == replace(ModelConfig(), node_completion=False)
+    assert recipe.train == replace(load_config().train, traj_nll="laplace")
+    assert recipe.data == load_config().data
