@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -69,7 +70,7 @@ class DataConfig:
         if len(self.train_weights) != caches:
             raise ConfigError(f"data.train_weights has {len(self.train_weights)} weights for {caches} data.train "
                               f"cache(s); give one weight per cache")
-        if any(not w >= 0.0 or w == float("inf") for w in self.train_weights) or not any(self.train_weights):
+        if any(not (math.isfinite(w) and w >= 0.0) for w in self.train_weights) or not any(self.train_weights):
             raise ConfigError(f"data.train_weights must be finite, >= 0 and not all 0, got {self.train_weights}")
 
     def vectorize_config(self) -> VectorizeConfig:

@@ -78,17 +78,17 @@ def synthetic_store(num_scenarios: int, seed: int, config: VectorizeConfig) -> A
     )
 
 
-def _load_caches(paths: Sequence[str | Path]) -> tuple[Any, list[int]]:
-    """The caches at ``paths`` concatenated in order, and how many samples each gave."""
+def _load_caches(path: str | Path | list[str]) -> tuple[Any, list[int]]:
+    """The cache at ``path``, or the caches of a list concatenated in order, and how many samples each gave."""
     from vectornet.data.cache import SampleStore
 
-    parts = [SampleStore.load(Path(p)) for p in paths]
+    parts = [SampleStore.load(Path(p)) for p in (path if isinstance(path, list) else [path])]
     return SampleStore.concatenate(parts), [len(part) for part in parts]
 
 
 def load_store(path: str | Path | list[str]) -> Any:
     """Every shard of the preprocessed cache at ``path``; of several caches, concatenated in order."""
-    return _load_caches(path if isinstance(path, list) else [path])[0]
+    return _load_caches(path)[0]
 
 
 class Stores(NamedTuple):
@@ -103,7 +103,7 @@ def build_stores(data: DataConfig) -> Stores:
     """The training and (optional) validation stores described by the ``data`` section."""
     vcfg = data.vectorize_config()
     if data.train is not None:
-        train, sizes = _load_caches(data.train if isinstance(data.train, list) else [data.train])
+        train, sizes = _load_caches(data.train)
         order = EpochOrder(tuple(sizes), None if data.train_weights is None else tuple(data.train_weights))
     elif data.synthetic_train > 0:
         train = synthetic_store(data.synthetic_train, data.synthetic_seed, vcfg)
