@@ -8,7 +8,8 @@
 # 36 cells), the VectorNet ablations of Tables 2 and 3 (9 cells), then the FLOPs table and the report
 # (rendered from the JSON in $RESULTS, so the CPU results of other datasets are kept).
 #
-# Every knob is an environment variable. The defaults size the run for roughly 10 minutes on one H100:
+# Every knob is an environment variable. The defaults aim at roughly 10 minutes on one H100 (an estimate from
+# the FLOPs, not yet measured: no GPU has been lent to this project):
 # 25 epochs, VectorNet on up to MAX_TRAIN training samples, the ConvNet (the expensive model: 10.5 GFLOPs
 # per target at r400) on CONVNET_MAX_TRAIN; raise them (or set them to "all") for longer runs.
 # A CPU smoke test of the script itself (seconds per step, tiny synthetic data):

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from vectornet.experiments.context import Context, FilteredStore, keep_categories
-from vectornet.experiments.schedule import Schedule, training_subset
+from vectornet.experiments.schedule import Schedule, curve, training_subset
 
 logger = logging.getLogger(__name__)
 
@@ -88,7 +88,8 @@ def train_cell(cell: AblationCell, train: Any, val: Any, schedule: Schedule, run
     last = result.history[-1]
     metrics = {k[len("val_"):]: float(v) for k, v in last.items() if k.startswith("val_")}
     return {"cell": asdict(cell), "key": cell.key, "metrics": metrics, "run_dir": str(run_dir),
-            "params": count_parameters(result.model), "train_samples": len(data), "seconds": result.seconds}
+            "params": count_parameters(result.model), "train_samples": len(data), "seconds": result.seconds,
+            "history": curve(result.history)}
 
 
 def run_ablations(train: Any, val: Any, schedule: Schedule, run_root: Path, *, hz: float = 10.0,

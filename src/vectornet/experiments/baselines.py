@@ -21,10 +21,12 @@ import torch
 from vectornet.experiments.context import FilteredStore
 from vectornet.experiments.flops import convnet_cost
 from vectornet.experiments.paper import TABLE1, convnet_name
-from vectornet.experiments.schedule import Schedule, evaluate_predictions, train_regressor
+from vectornet.experiments.schedule import Schedule, curve, evaluate_predictions, train_regressor
 
 logger = logging.getLogger(__name__)
 
+# The baseline families, in the order they run; `vectornet experiment baselines --methods` picks a subset.
+METHODS: Final = ("constant_velocity", "nearest_neighbor", "lstm", "convnet")
 
 
 @dataclass(frozen=True)
@@ -114,36 +116,49 @@ def run_baselines(
     dataset: str,
     cells: Sequence[ConvNetCell] = (ConvNetCell(100, 3, "1x1"),),
     hz: float = 10.0,
+    methods: Sequence[str] = METHODS,
 ) -> dict[str, Any]:
-    """Run every baseline; trained ones write ``run_root/<name>/metrics.csv``.
+    """Run the baselines in ``methods`` (default: all of :data:`METHODS`).
+
+    The trained ones write ``run_root/<name>/metrics.csv``.
 
     Returns:
-        ``{"methods": {name: metrics}, "convnet": [cell rows], "runs": {name: run_dir}, "train_samples": {...}}``.
+        ``{"methods": {name: metrics}, "convnet": [cell rows], "runs": {name: run_dir}, "histories": {name:
+        epoch rows}, "train_samples": {...}}``.
     """
     from vectornet.baselines.constant_velocity import constant_velocity_batch
     from vectornet.baselines.lstm import LSTMEncoderDecoder
     from vectornet.baselines.raster_model import RasterConfig, RasterConvNet
 
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown:
+        raise ValueError(f"unknown baseline method(s) {unknown}; expected some of {list(METHODS)}")
     cpu = torch.device("cpu")
-    methods: dict[str, dict[str, float]] = {}
-    for mode, label in (("last", "last step"), ("mean", "mean over the last 1 s")):
-        methods[f"Constant Velocity ({label})"] = evaluate_predictions(
-            lambda b, mode=mode: constant_velocity_batch(b, hz=hz, mode=mode), val,
-            batch_size=schedule.eval_batch_size, device=cpu, hz=hz)
-    logger.info("constant velocity done")
-    methods.update(_nearest_neighbour(train, val, schedule, hz))
-    logger.info("nearest neighbour done")
+    results: dict[str, dict[str, float]] = {}
     runs: dict[str, str] = {}
-    sizes: dict[str, int] = {"Nearest Neighbor K=1": len(train), "Nearest Neighbor K=6": len(train)}
-    torch.manual_seed(schedule.seed)
-    lstm = train_regressor(LSTMEncoderDecoder(future_steps=val.future_steps), train, val, schedule,
-                           run_root / "lstm_ed", hz=hz, max_train_samples=schedule.max_train_samples)
-    methods["LSTM ED"] = lstm["metrics"]
-    runs["LSTM ED"], sizes["LSTM ED"] = str(run_root / "lstm_ed"), lstm["train_samples"]
-    logger.info("LSTM ED done in %.0f s", lstm["seconds"])
+    histories: dict[str, list[dict[str, float]]] = {}
+    sizes: dict[str, int] = {}
+    if "constant_velocity" in methods:
+        for mode, label in (("last", "last step"), ("mean", "mean over the last 1 s")):
+            results[f"Constant Velocity ({label})"] = evaluate_predictions(
+                lambda b, mode=mode: constant_velocity_batch(b, hz=hz, mode=mode), val,
+                batch_size=schedule.eval_batch_size, device=cpu, hz=hz)
+        logger.info("constant velocity done")
+    if "nearest_neighbor" in methods:
+        results.update(_nearest_neighbour(train, val, schedule, hz))
+        sizes.update({"Nearest Neighbor K=1": len(train), "Nearest Neighbor K=6": len(train)})
+        logger.info("nearest neighbour done")
+    if "lstm" in methods:
+        torch.manual_seed(schedule.seed)
+        lstm = train_regressor(LSTMEncoderDecoder(future_steps=val.future_steps), train, val, schedule,
+                               run_root / "lstm_ed", hz=hz, max_train_samples=schedule.max_train_samples)
+        results["LSTM ED"] = lstm["metrics"]
+        runs["LSTM ED"], sizes["LSTM ED"] = str(run_root / "lstm_ed"), lstm["train_samples"]
+        histories["LSTM ED"] = curve(lstm["history"])
+        logger.info("LSTM ED done in %.0f s", lstm["seconds"])
     conv_limit = schedule.convnet_max_train_samples or schedule.max_train_samples
     rows = []
-    for cell in cells:
+    for cell in cells if "convnet" in methods else ():
         cfg = RasterConfig(resolution=cell.resolution, kernel=cell.kernel, crop=cell.crop,  # type: ignore[arg-type]
                            region_m=region_m(dataset), history_steps=val.history_steps,
                            future_steps=val.future_steps, hz=hz)
@@ -154,8 +169,9 @@ def run_baselines(
         rows.append({"name": cell.name, "resolution": cell.resolution, "kernel": cell.kernel, "crop": cell.crop,
                      "metrics": result["metrics"], "train_samples": result["train_samples"],
                      "seconds": result["seconds"], "gflops": flops / 1e9, "params": params})
-        methods[cell.name] = result["metrics"]
+        results[cell.name] = result["metrics"]
         runs[cell.name], sizes[cell.name] = str(run_root / cell.name), result["train_samples"]
+        histories[cell.name] = curve(result["history"])
         logger.info("%s done in %.0f s", cell.name, result["seconds"])
-    return {"methods": methods, "convnet": rows, "runs": runs, "train_samples": sizes,
+    return {"methods": results, "convnet": rows, "runs": runs, "histories": histories, "train_samples": sizes,
             "val_samples": len(val), "schedule": schedule.to_dict()}

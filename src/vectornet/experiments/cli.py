@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Final
 
-from vectornet.experiments.baselines import ConvNetCell, convnet_grid
+from vectornet.experiments.baselines import METHODS, ConvNetCell, convnet_grid
 from vectornet.experiments.datasets import DATASETS, WAYMO_WINDOWS
 from vectornet.experiments.schedule import Schedule
 
@@ -36,6 +36,8 @@ _BASELINES_EXAMPLES: Final = """examples:
   vectornet experiment baselines --dataset argoverse1 --convnet-grid paper --epochs 25 --device cuda
   # any product of resolutions, kernels and crops
   vectornet experiment baselines --convnet-grid custom --resolutions 100 200 --kernels 3 5 --crops 1x1 traj
+  # more ConvNet cells added to the results already there (same schedule; run several at once if you like)
+  vectornet experiment baselines --methods convnet --merge --resolutions 100 --kernels 5 7
 """
 _ABLATIONS_EXAMPLES: Final = """examples:
   # Tables 2 and 3 (9 distinct cells), same data, seed and schedule for every cell
@@ -106,6 +108,11 @@ def add_experiment_parser(subparsers: Any) -> None:
     _common(p, epochs=CPU_EPOCHS)
     p.add_argument("--dataset", default="argoverse1", choices=DATASETS)
     p.add_argument("--output", type=Path, default=DEFAULT_RESULTS, help="results folder (<dataset>-baselines.json)")
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS,
+                   help="the baseline families to run")
+    p.add_argument("--merge", action="store_true",
+                   help="add the results to <dataset>-baselines.json instead of replacing it (the schedule must "
+                        "match the file's but for the training-subset sizes)")
     _convnet_args(p, "custom")
 
     p = add("ablations", "VectorNet context / node completion / depth / width (Tables 2, 3)", _ABLATIONS_EXAMPLES)
@@ -140,7 +147,8 @@ def _setup(args: argparse.Namespace, results_dir: Path, command: str) -> Any:
     return ExperimentSetup(data_root=args.data_root, results_dir=results_dir, work_dir=args.work_dir,
                            schedule=schedule, convnet_cells=cells, command=command,
                            waymo_windows=tuple(args.waymo_windows),
-                           synthetic_scenes=(args.synthetic_scenes[0], args.synthetic_scenes[1]))
+                           synthetic_scenes=(args.synthetic_scenes[0], args.synthetic_scenes[1]),
+                           baseline_methods=tuple(getattr(args, "methods", METHODS)))
 
 
 def run_experiment(args: argparse.Namespace, argv: Sequence[str] | None = None) -> int:
@@ -162,7 +170,7 @@ def run_experiment(args: argparse.Namespace, argv: Sequence[str] | None = None) 
         return 0
     setup = _setup(args, args.output, command)
     if name == "baselines":
-        out = report.run_dataset_baselines(setup, args.dataset)
+        out = report.run_dataset_baselines(setup, args.dataset, merge=args.merge)
         from vectornet.train.evaluate import format_table
 
         print(format_table(out["methods"]))

@@ -3,12 +3,14 @@
 Results are JSON under the results folder (``<dataset>-baselines.json``, ``<dataset>-ablations.json``,
 ``flops.json``), each with the command, data, protocol, schedule and hardware that produced it; the markdown
 report and the PNG training curves are rendered from those files only, so ``--reuse`` can re-render or
-fill in missing experiments (for example after ``benchmarks/gpu.sh``) without rerunning the others. The
-findings are written from the measured numbers.
+fill in missing experiments (for example after ``benchmarks/gpu.sh``) without rerunning the others, and
+``baselines --merge`` can add methods to a baselines file from several runs. The training curves are kept in
+the JSON too. The findings are written from the measured numbers.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import math
@@ -23,7 +25,7 @@ from typing import Any, Final
 import torch
 
 from vectornet.experiments.ablations import TABLE2_CELLS, AblationCell, find_cell, run_ablations
-from vectornet.experiments.baselines import ConvNetCell, run_baselines
+from vectornet.experiments.baselines import METHODS, ConvNetCell, run_baselines
 from vectornet.experiments.datasets import dataset_spec, load_dataset
 from vectornet.experiments.flops import flops_table, is_linear
 from vectornet.experiments.paper import PAPER_TRAIN_SIZE, paper_dataset
@@ -67,6 +69,7 @@ class ExperimentSetup:
         command: the command line that produced the results (recorded in every JSON).
         waymo_windows: current steps of the Waymo windows.
         synthetic_scenes: (train, val) scenes of the synthetic dataset.
+        baseline_methods: the baseline families to run (see :data:`~vectornet.experiments.baselines.METHODS`).
     """
 
     data_root: Path
@@ -77,6 +80,7 @@ class ExperimentSetup:
     command: str = ""
     waymo_windows: tuple[int, ...] = (10, 30, 50)
     synthetic_scenes: tuple[int, int] = field(default=(40, 12))
+    baseline_methods: tuple[str, ...] = METHODS
 
 
 def hardware() -> str:
@@ -140,14 +144,82 @@ def _stores(setup: ExperimentSetup, dataset: str) -> tuple[Any, Any]:
     return train, validation_subset(val, setup.schedule)
 
 
-def run_dataset_baselines(setup: ExperimentSetup, dataset: str) -> dict[str, Any]:
-    """Run the baselines on ``dataset`` and write ``<results>/<dataset>-baselines.json``."""
+# Schedule fields that may differ between the runs merged into one baselines file: the training subset of
+# every method is recorded beside its metrics, and the device does not change what is computed.
+_MERGE_FREE: Final = frozenset({"max_train_samples", "convnet_max_train_samples", "device"})
+
+
+def check_mergeable(existing: Mapping[str, Any], provenance: Mapping[str, Any], path: Path) -> None:
+    """Raise unless a run with ``provenance`` may be merged into the baselines file ``existing``.
+
+    Raises:
+        ValueError: another dataset, protocol or validation set, or another schedule (beyond the
+            training-subset sizes, which are recorded per method).
+    """
+    # Compared as written to JSON, where a missing limit (None) reads back as NaN.
+    old_p, new_p = _clean(existing["provenance"]), _clean(provenance)
+    problems = [f"{k}: {old_p.get(k)!r} in the file, {new_p.get(k)!r} now"
+                for k in ("dataset", "protocol", "val_samples") if old_p.get(k) != new_p.get(k)]
+    old_s, new_s = old_p["schedule"], new_p["schedule"]
+    problems += [f"schedule.{k}: {old_s.get(k)!r} in the file, {new_s.get(k)!r} now"
+                 for k in sorted((set(old_s) | set(new_s)) - _MERGE_FREE) if old_s.get(k) != new_s.get(k)]
+    if problems:
+        raise ValueError(f"{path}: cannot merge these baselines into the file, the runs differ in "
+                         + "; ".join(problems) + " (write to another --output, or run without --merge)")
+
+
+def merge_baselines(existing: Mapping[str, Any], new: Mapping[str, Any], path: Path) -> dict[str, Any]:
+    """``existing`` with the methods of ``new`` added (a method in both takes ``new``'s result).
+
+    The merged file keeps the first run's ``provenance`` and lists every later run under ``additions``
+    (its provenance and the methods it produced), so every number still says which command made it.
+
+    Raises:
+        ValueError: the runs are not comparable (see :func:`check_mergeable`).
+    """
+    check_mergeable(existing, new["provenance"], path)
+    old_p, new_p = existing["provenance"], new["provenance"]
+    names = set(new["methods"])
+    rows = [r for r in existing.get("convnet", []) if r["name"] not in names] + list(new.get("convnet", []))
+    return {
+        "methods": {**existing["methods"], **new["methods"]},
+        "convnet": rows,
+        "runs": {**existing.get("runs", {}), **new.get("runs", {})},
+        "histories": {**existing.get("histories", {}), **new.get("histories", {})},
+        "train_samples": {**existing.get("train_samples", {}), **new.get("train_samples", {})},
+        "val_samples": existing["val_samples"],
+        "schedule": existing["schedule"],
+        "provenance": old_p,
+        "additions": [*existing.get("additions", []), {**new_p, "methods": list(new["methods"])}],
+    }
+
+
+def run_dataset_baselines(setup: ExperimentSetup, dataset: str, *, merge: bool = False) -> dict[str, Any]:
+    """Run the baselines on ``dataset`` and write ``<results>/<dataset>-baselines.json``.
+
+    Args:
+        setup: data, schedule, methods and output folders.
+        dataset: the dataset to run.
+        merge: add the results to the file's instead of replacing it (see :func:`merge_baselines`); runs
+            merging into the same file at once are serialised by a lock file beside it.
+    """
+    path = results_path(setup.results_dir, dataset, BASELINES_JSON)
     train, val = _stores(setup, dataset)
+    if merge and path.is_file():  # before training, so a mismatch costs nothing
+        check_mergeable(read_json(path), _provenance(setup, dataset, train, val, 0.0), path)
     t0 = time.perf_counter()
     out = run_baselines(train, val, setup.schedule, setup.work_dir / "runs" / dataset / "baselines",
-                        dataset=dataset, cells=setup.convnet_cells)
+                        dataset=dataset, cells=setup.convnet_cells, methods=setup.baseline_methods)
     out["provenance"] = _provenance(setup, dataset, train, val, time.perf_counter() - t0)
-    write_json(results_path(setup.results_dir, dataset, BASELINES_JSON), out)
+    if not merge:
+        write_json(path, out)
+        return out
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.with_name(path.name + ".lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.is_file():
+            out = merge_baselines(read_json(path), out, path)
+        write_json(path, out)
     return out
 
 
@@ -267,17 +339,26 @@ def findings(results: Mapping[str, Mapping[str, Any]], flops: Mapping[str, Any],
 
 # Curves.
 
-def _runs(res: Mapping[str, Any]) -> dict[str, Path]:
-    runs = {name: Path(p) for name, p in res.get("baselines", {}).get("runs", {}).items()}
+def _curves(res: Mapping[str, Any]) -> dict[str, list[dict[str, float]]]:
+    """Epoch rows of every trained run: from the results file, else from its run folder's metrics.csv."""
+    base = res.get("baselines", {})
+    runs: dict[str, tuple[list[dict[str, float]] | None, Path]] = {
+        name: (base.get("histories", {}).get(name), Path(p)) for name, p in base.get("runs", {}).items()}
     for r in res.get("ablations", {}).get("cells", []):
-        runs[f"VectorNet {r['key']}"] = Path(r["run_dir"])
-    return {n: p for n, p in runs.items() if (p / METRICS_CSV).is_file()}
+        runs[f"VectorNet {r['key']}"] = (r.get("history"), Path(r["run_dir"]))
+    curves = {}
+    for name, (history, run) in runs.items():
+        if history:
+            curves[name] = list(history)
+        elif (run / METRICS_CSV).is_file():
+            curves[name] = read_metrics_csv(run / METRICS_CSV)
+    return curves
 
 
 def plot_curves(res: Mapping[str, Any], path: Path, title: str) -> bool:
-    """Validation DE@3s and training loss per epoch of every run with a metrics.csv; False when none has one."""
-    runs = _runs(res)
-    if not runs:
+    """Validation DE@3s and training loss per epoch of every trained run; False when no curve is known."""
+    curves = _curves(res)
+    if not curves:
         return False
     import matplotlib
 
@@ -285,8 +366,7 @@ def plot_curves(res: Mapping[str, Any], path: Path, title: str) -> bool:
     import matplotlib.pyplot as plt
 
     fig, (ax_de, ax_loss) = plt.subplots(1, 2, figsize=(13, 4.8))
-    for name, run in sorted(runs.items()):
-        rows = read_metrics_csv(run / METRICS_CSV)
+    for name, rows in sorted(curves.items()):
         epochs = [r["epoch"] for r in rows]
         style = "-" if name.startswith("VectorNet") else "--"
         ax_de.plot(epochs, [r.get("val_DE@3s", math.nan) for r in rows], style, marker="o", ms=3, label=name)
@@ -306,8 +386,11 @@ def plot_curves(res: Mapping[str, Any], path: Path, title: str) -> bool:
 
 def _provenance_lines(res: Mapping[str, Any]) -> list[str]:
     lines = []
-    for key in ("baselines", "ablations"):
-        p = res.get(key, {}).get("provenance")
+    added = res.get("baselines", {}).get("additions", [])
+    runs = [("baselines", res.get("baselines", {}).get("provenance")),
+            *((f"baselines, added ({', '.join(a['methods'])})", a) for a in added),
+            ("ablations", res.get("ablations", {}).get("provenance"))]
+    for key, p in runs:
         if not p:
             continue
         lines += [

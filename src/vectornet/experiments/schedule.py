@@ -112,6 +112,15 @@ def read_metrics_csv(path: Path) -> list[dict[str, float]]:
         return [{k: float(v) if v not in ("", None) else math.nan for k, v in r.items()} for r in csv.DictReader(f)]
 
 
+def curve(history: list[dict[str, float]]) -> list[dict[str, float]]:
+    """The part of epoch rows the report plots and keeps in its JSON: epoch, training loss, validation metrics.
+
+    Kept in the results file itself, so the training curves can be redrawn where the run folders are gone.
+    """
+    return [{k: float(v) for k, v in row.items() if k in ("epoch", "train_loss") or k.startswith("val_")}
+            for row in history]
+
+
 @torch.no_grad()
 def evaluate_predictions(predict: Any, store: Any, *, batch_size: int, device: torch.device, hz: float = 10.0
                          ) -> dict[str, float]:
