@@ -17,8 +17,10 @@ scene's focal track at its last observed step:
   these distances stay small at every step; a map that holds only part of the lanes shows it in the future.
 
 A map converted from intermediate files (as ``../shared/data/argoverse1`` is) can silently drop lanes; this
-script measures it where the published files of some of the same sequences are at hand. The README's figures
-on the completeness of the Argoverse 1 tables' maps come from the command above.
+script measures it where the published files of some of the same sequences are at hand
+(``docs/results/argoverse1-map-completeness.json`` holds the result of the command above). It checks that two
+copies agree: a mistake made the same way in both (as the rotated Argoverse 1 lanes before 2026-12-16 were)
+passes unseen, and only the distances of the future positions can hint at it.
 """
 
 from __future__ import annotations

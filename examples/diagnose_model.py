@@ -19,7 +19,7 @@ Prints, for the validation store:
 * with ``--train``, DE@3s of the model and of constant velocity on a seeded subset of the training store, to
   tell underfitting from overfitting.
 
-The README's and docs/model.md's diagnostic numbers come from this script.
+The diagnostic numbers of docs/experiments.md come from this script.
 """
 
 from __future__ import annotations

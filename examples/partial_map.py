@@ -10,8 +10,8 @@ Synthetic scenes have a complete map by construction. This script drops each map
 the run configuration and overrides given, on ``--train-scenes`` / ``--val-scenes`` scenes generated as
 ``vectornet train --set data.synthetic_train=N`` generates them (validation: seed + 1). Comparing
 ``--keep 1`` (the full map), ``--keep 0.5`` and a run with ``data.include_map=false`` tells how much of
-the map's benefit survives a map that holds half the lanes, which is what the Argoverse 1 tables hold
-(``examples/compare_maps.py``). The README's synthetic partial-map row comes from this script.
+the map's benefit survives a map that holds half the lanes. The synthetic partial-map row of
+``docs/experiments.md`` comes from this script.
 """
 
 from __future__ import annotations

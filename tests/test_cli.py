@@ -1,17 +1,23 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import torch
 import yaml
 
 from vectornet.cli import build_parser, main
+from vectornet.data.scenario import MapPolylines, Scenario, Tracks
+from vectornet.data.tables import write_tables
 
 SUBCOMMANDS = ["preprocess", "train", "evaluate", "predict", "visualize", "demo"]
+EXPERIMENTS = ["baselines", "ablations", "flops", "report"]
 TINY_MODEL = ["--set", "model.hidden=16", "--set", "model.global_width=16", "--set", "model.decoder_hidden=16"]
 
 
@@ -30,6 +36,33 @@ def test_help_has_examples(command: str, capsys: pytest.CaptureFixture[str]) -> 
     assert exc.value.code == 0
     out = capsys.readouterr().out
     assert f"vectornet {command}" in out and "examples:" in out
+
+
+@pytest.mark.parametrize("command", [[c] for c in SUBCOMMANDS] + [["experiment", e] for e in EXPERIMENTS])
+def test_help_shows_each_default_once(command: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main([*command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: None)" not in text and "(default: [])" not in text and "(default: False)" not in text
+    assert not re.search(r"\(default[^()]*\) \(default", text)
+
+
+def test_preprocess_help_has_readable_metavars(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["preprocess", "--help"])
+    out = capsys.readouterr().out
+    assert "VZ_" not in out and "--targets {focal,focal_and_scored,all}" in out
+    assert "--map-radius M" in out and "--history-steps N" in out and "--shard I/N" in out
+    assert "(default: 65.0)" in out and "(default: 0/1)" in out
+
+
+def test_options_a_subcommand_ignores_are_not_listed(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["visualize", "--help"])
+    assert "--batch-size" not in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["visualize", "--checkpoint", "x.pt", "--batch-size", "4"])
+    assert "unrecognized arguments: --batch-size" in capsys.readouterr().err
 
 
 def test_top_level_help_lists_every_subcommand() -> None:
@@ -117,3 +150,84 @@ def test_train_on_several_caches(tmp_path: Path) -> None:
                "--set", "train.progress=false"])
     assert rc == 0
     assert yaml.safe_load((weighted / "config.yaml").read_text())["data"]["train_weights"] == [1.0, 0.5]
+
+
+def _scene(sid: str) -> Scenario:
+    steps = np.arange(50)
+    xy = np.stack([steps * 1.0, np.zeros(50)], 1)
+    tracks = Tracks.from_arrays(["t", "o"], [0, 0], [2, 0], [steps, steps], [xy, xy + 3])
+    return Scenario(sid, tracks, MapPolylines.from_arrays([0], [0], [xy[:5]]))
+
+
+@pytest.fixture(scope="module")
+def tables(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("tables")
+    write_tables([_scene("a"), _scene("b")], out)
+    return out
+
+
+def _one_line_error(capsys: pytest.CaptureFixture[str], *needles: str) -> None:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "error:" in err, err
+    for needle in needles:
+        assert needle in err, (needle, err)
+
+
+@pytest.mark.parametrize("fmt", ["tables", "argoverse1", "argoverse2"])
+def test_preprocess_of_a_missing_or_empty_folder_fails(fmt: str, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    missing, empty, other = tmp_path / "missing", tmp_path / "empty", tmp_path / "other"
+    empty.mkdir()
+    other.mkdir()
+    (other / "notes.txt").write_text("not a dataset")
+    for folder, what in ((missing, "does not exist"), (empty, "is empty"), (other, "")):
+        out = tmp_path / f"out-{folder.name}"
+        assert main(["-q", "preprocess", "--format", fmt, "--input", str(folder), "--output", str(out)]) == 2
+        _one_line_error(capsys, str(folder), what)
+        assert not out.exists()
+
+
+def test_preprocess_of_tables_without_map_needs_no_map(tables: Path, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    folder = tmp_path / "tracks-only"
+    folder.mkdir()
+    (folder / "tracks.parquet").write_bytes((tables / "tracks.parquet").read_bytes())
+    argv = ["preprocess", "--format", "tables", "--input", str(folder), "--no-progress"]
+    assert main([*argv, "--output", str(tmp_path / "a")]) == 2
+    _one_line_error(capsys, str(folder), "map.parquet", "--no-map")
+    assert main([*argv, "--output", str(tmp_path / "b"), "--no-map"]) == 0
+    assert "2 samples from 2 scenarios" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("file", "column"), [("tracks.parquet", "timestep"), ("map.parquet", "kind")])
+def test_preprocess_names_a_missing_column(file: str, column: str, tables: Path, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    folder = tmp_path / "tables"
+    folder.mkdir()
+    for name in ("tracks.parquet", "map.parquet"):
+        table = pq.read_table(tables / name)
+        pq.write_table(table.drop_columns([column]) if name == file else table, folder / name)
+    argv = ["preprocess", "--format", "tables", "--input", str(folder), "--output", str(tmp_path / "out")]
+    assert main([*argv, "--no-progress"]) == 2
+    _one_line_error(capsys, str(folder / file), column)
+
+
+def test_preprocess_without_a_single_sample_fails(tables: Path, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["preprocess", "--format", "tables", "--input", str(tables), "--output", str(tmp_path / "out")]
+    assert main([*argv, "--no-progress", "--min-history-steps", "99"]) == 2
+    _one_line_error(capsys, "0 samples from 2 scenarios", str(tables), "short_history")
+
+
+def test_unknown_targets_value_is_a_one_line_error(tables: Path, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["preprocess", "--format", "tables", "--input", str(tables), "--output", str(tmp_path / "out")]
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--targets", "everything"])
+    assert exc.value.code == 2
+    _one_line_error(capsys, "--targets", "'everything'", "focal_and_scored")
+
+
+def test_resume_without_last_checkpoint_fails(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", "--run-dir", str(tmp_path / "run"), "--resume"]) == 2
+    _one_line_error(capsys, str(tmp_path / "run" / "last.pt"))

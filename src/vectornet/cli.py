@@ -10,11 +10,12 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Final
 
+from vectornet.argparsing import EXIT_USAGE, ArgumentParser, HelpFormatter
 from vectornet.errors import CheckpointError
 from vectornet.train.config import ConfigError
+from vectornet.vectorize.config import TARGET_MODES
 
 logger = logging.getLogger("vectornet")
-EXIT_USAGE: Final = 2
 
 _TRAIN_EXAMPLES: Final = """examples:
   # train on a preprocessed cache with the paper's schedule (Adam 1e-3, x0.3 every 5 epochs, 25 epochs)
@@ -56,29 +57,30 @@ _PREPROCESS_EXAMPLES: Final = """examples:
 """
 
 
-class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Keeps the examples' layout and shows defaults."""
-
-
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, help="YAML file with data/model/train sections (only keys that change)")
+    p.add_argument("--config", type=Path, metavar="YAML",
+                   help="YAML file with data/model/train sections (only keys that change)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one config key (repeatable), e.g. train.lr=0.0005")
 
 
 def _add_data_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", type=Path, help="preprocessed cache directory (vectornet preprocess output)")
+    p.add_argument("--data", type=Path, metavar="CACHE",
+                   help="preprocessed cache directory (vectornet preprocess output)")
     p.add_argument("--synthetic", type=int, default=0, metavar="N",
                    help="instead of --data, generate N synthetic scenes in memory")
     p.add_argument("--seed", type=int, default=1, help="seed of --synthetic scenes")
-    p.add_argument("--targets", default="all", choices=["focal", "focal_and_scored", "all"],
-                   help="targets of --synthetic scenes")
+    p.add_argument("--targets", default="all", choices=TARGET_MODES, help="targets of --synthetic scenes")
 
 
 def _add_model_args(p: argparse.ArgumentParser, *, required: bool = True) -> None:
-    p.add_argument("--checkpoint", type=Path, required=required, help="checkpoint (best.pt / last.pt of a run)")
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
-    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--checkpoint", type=Path, required=required, metavar="FILE",
+                   help="checkpoint (best.pt / last.pt of a run)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where the model runs")
+
+
+def _add_batch_size_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--batch-size", type=int, default=256, metavar="N", help="samples per model call")
 
 
 def _add_precision_arg(p: argparse.ArgumentParser) -> None:
@@ -93,66 +95,72 @@ def build_parser() -> argparse.ArgumentParser:
     from vectornet.data.preprocess import add_preprocess_arguments
     from vectornet.experiments.cli import add_experiment_parser
 
-    parser = argparse.ArgumentParser(
-        prog="vectornet", formatter_class=_Formatter,
+    parser = ArgumentParser(
+        prog="vectornet", formatter_class=HelpFormatter,
         description="VectorNet (Gao et al., CVPR 2020): vectorized HD maps and agent dynamics for motion forecasting.",
         epilog="Run `vectornet demo` for an end-to-end run on synthetic scenes; `vectornet COMMAND --help` for more.",
     )
     parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def add(name: str, help_: str, epilog: str, formatter: type[argparse.HelpFormatter] = _Formatter
-            ) -> argparse.ArgumentParser:
-        return sub.add_parser(name, help=help_, description=help_, epilog=epilog, formatter_class=formatter)
+    def add(name: str, help_: str, epilog: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help_, description=help_, epilog=epilog, formatter_class=HelpFormatter)
 
-    # The preprocess engine's options document their own defaults.
-    p = add("preprocess", "vectorize a dataset into a sharded sample cache", _PREPROCESS_EXAMPLES,
-            argparse.RawDescriptionHelpFormatter)
+    p = add("preprocess", "vectorize a dataset into a sharded sample cache", _PREPROCESS_EXAMPLES)
     add_preprocess_arguments(p)
 
     p = add("train", "train a VectorNet (CPU, GPU or torchrun DDP)", _TRAIN_EXAMPLES)
     _add_config_args(p)
-    p.add_argument("--run-dir", type=Path, default=Path("runs/vectornet"), help="checkpoints, logs, config")
+    p.add_argument("--run-dir", type=Path, default=Path("runs/vectornet"), metavar="RUN_DIR",
+                   help="checkpoints, logs, config")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt with RUN_DIR/config.yaml")
-    p.add_argument("--train", type=str, nargs="+",
+    p.add_argument("--train", type=str, nargs="+", metavar="CACHE",
                    help="training cache directory, or several whose samples are concatenated (sets data.train)")
     p.add_argument("--train-weights", type=float, nargs="+", metavar="W",
                    help="one weight per --train cache: W takes floor(W) copies of it plus a fresh random "
                         "W - floor(W) of its samples each epoch (sets data.train_weights)")
-    p.add_argument("--val", type=str, help="validation cache directory (sets data.val)")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="sets train.device")
+    p.add_argument("--val", type=str, metavar="CACHE", help="validation cache directory (sets data.val)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="sets train.device (default: the config's)")
 
     p = add("evaluate", "ADE / DE@1s,2s,3s (and @6 metrics) of a checkpoint or a baseline", _EVALUATE_EXAMPLES)
     _add_model_args(p, required=False)
+    _add_batch_size_arg(p)
     _add_precision_arg(p)
     _add_data_args(p)
     p.add_argument("--baseline", choices=["constant_velocity"], help="also evaluate this baseline")
-    p.add_argument("--output", type=Path, default=Path("evaluation"), help="metrics.json + per_scenario.csv")
+    p.add_argument("--output", type=Path, default=Path("evaluation"), metavar="DIR",
+                   help="metrics.json + per_scenario.csv")
     p.add_argument("--hz", type=float, default=10.0, help="sampling rate of the trajectories")
 
     p = add("predict", "write map-frame predictions as Parquet", _PREDICT_EXAMPLES)
     _add_model_args(p)
+    _add_batch_size_arg(p)
     _add_precision_arg(p)
     _add_data_args(p)
-    p.add_argument("--output", type=Path, default=Path("predictions.parquet"))
+    p.add_argument("--output", type=Path, default=Path("predictions.parquet"), metavar="PARQUET",
+                   help="the predictions file")
 
     p = add("visualize", "PNGs of predictions and attention (paper Figure 4)", _VISUALIZE_EXAMPLES)
     _add_model_args(p)
     _add_data_args(p)
-    p.add_argument("--output", type=Path, default=Path("pictures"))
-    p.add_argument("--count", type=int, default=8, help="number of samples to draw (spread over the store)")
-    p.add_argument("--scenario", action="append", default=[], help="draw the targets of this scenario id")
+    p.add_argument("--output", type=Path, default=Path("pictures"), metavar="DIR", help="folder of the PNGs")
+    p.add_argument("--count", type=int, default=8, metavar="N",
+                   help="number of samples to draw (spread over the store)")
+    p.add_argument("--scenario", action="append", default=[], metavar="ID",
+                   help="draw the targets of this scenario id (repeatable; instead of --count)")
 
     p = add("demo", "synthetic end-to-end run: generate, train, evaluate vs constant velocity, draw", _DEMO_EXAMPLES)
     from vectornet.demo import DEFAULT_MINUTES, DEFAULT_SCENES, DEFAULT_TEST_SCENES
 
-    p.add_argument("--output", type=Path, default=Path("demo_output"))
-    p.add_argument("--scenes", type=int, default=DEFAULT_SCENES, help="training scenes")
-    p.add_argument("--test-scenes", type=int, default=DEFAULT_TEST_SCENES, help="held-out test scenes")
-    p.add_argument("--epochs", type=int, default=None, help="epochs (default: as many as --minutes allows, <= 25)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--minutes", type=float, default=DEFAULT_MINUTES, help="training time budget")
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--output", type=Path, default=Path("demo_output"), metavar="DIR",
+                   help="results.md, metrics.json, pictures and the run")
+    p.add_argument("--scenes", type=int, default=DEFAULT_SCENES, metavar="N", help="training scenes")
+    p.add_argument("--test-scenes", type=int, default=DEFAULT_TEST_SCENES, metavar="N", help="held-out test scenes")
+    p.add_argument("--epochs", type=int, default=None, metavar="N",
+                   help="epochs (default: as many as --minutes allows, <= 25)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scenes and the training")
+    p.add_argument("--minutes", type=float, default=DEFAULT_MINUTES, metavar="M", help="training time budget")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where the model trains")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_experiment_parser(sub)
     return parser
@@ -177,8 +185,12 @@ def _cmd_preprocess(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from vectornet.train.config import load_config
-    from vectornet.train.trainer import train
+    from vectornet.train.trainer import LAST, train
 
+    if args.resume and not (args.run_dir / LAST).is_file():
+        # Checked first: without the run's config.yaml the defaults would fail on something unrelated.
+        raise CheckpointError(f"--resume: no checkpoint {args.run_dir / LAST} to resume from "
+                              "(check --run-dir, or start the run without --resume)")
     overrides = list(args.overrides)
     caches = None if args.train is None else args.train[0] if len(args.train) == 1 else list(args.train)
     for flag, key in ((caches, "data.train"), (args.train_weights, "data.train_weights"), (args.val, "data.val"),

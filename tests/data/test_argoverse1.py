@@ -117,4 +117,6 @@ def test_city_map_is_cached(shared_data: Path) -> None:
     path = shared_data / "argoverse1-raw" / "map_files" / "pruned_argoverse_MIA_10316_vector_map.xml"
     first = load_city_map(path)
     assert load_city_map(path) is first
-    assert first.num_lanes > 3000 and (np.diff(first.offsets) == 10).all()
+    # A vector map lists every lane once (earlier copies of the shared partial map repeated them).
+    assert first.num_lanes > 1000 and len(set(first.lane_ids.tolist())) == first.num_lanes
+    assert (np.diff(first.offsets) == 10).all()

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from vectornet.data import preprocess as pp
@@ -83,14 +84,58 @@ def test_strict_stops_at_the_first_bad_scenario(mixed_tables: Path, tmp_path: Pa
     assert pp.run_preprocess_from_args(args) == 0
 
 
-def test_unreadable_file_is_reported(good_tables: Path, tmp_path: Path) -> None:
+def test_unreadable_map_stops_the_run_before_any_output(good_tables: Path, tmp_path: Path) -> None:
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "tracks.parquet").write_bytes((good_tables / "tracks.parquet").read_bytes())
     (broken / "map.parquet").write_bytes(b"PAR1 this is not parquet")
-    m = _run(broken, tmp_path / "out")
-    assert m["scenarios"] == 10 and m["samples"] == 0
-    assert m["skipped"] == {"unreadable": 10}
+    with pytest.raises(pp.InputError, match=r"map\.parquet") as e:
+        _run(broken, tmp_path / "out")
+    assert e.value.__cause__ is not None and getattr(e.value.__cause__, "reason", None) == "unreadable"
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("fmt", pp.FORMATS)
+def test_missing_or_empty_input_is_refused(fmt: str, tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("not a dataset")
+    no_scenario = r"tracks\.parquet: file not found" if fmt == "tables" else "no scenarios"
+    for name, what in (("missing", "does not exist"), ("empty", "is empty"), ("other", no_scenario)):
+        with pytest.raises(pp.InputError, match=what) as e:
+            pp.preprocess(fmt, tmp_path / name, tmp_path / f"out-{name}", config=CFG, progress=False)
+        assert str(tmp_path / name) in str(e.value)
+        assert not (tmp_path / f"out-{name}").exists()
+
+
+def test_tables_without_map_need_no_map(good_tables: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "tracks-only"
+    folder.mkdir()
+    (folder / "tracks.parquet").write_bytes((good_tables / "tracks.parquet").read_bytes())
+    with pytest.raises(pp.InputError, match=r"no map\.parquet in .*tracks-only"):
+        _run(folder, tmp_path / "a")
+    m = _run(folder, tmp_path / "b", config=VectorizeConfig(include_map=False))
+    assert m["samples"] == 10 and m["skipped"] == {}
+
+
+def test_missing_column_stops_the_run_naming_it(good_tables: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "no-y"
+    folder.mkdir()
+    (folder / "map.parquet").write_bytes((good_tables / "map.parquet").read_bytes())
+    pq.write_table(pq.read_table(good_tables / "tracks.parquet").drop_columns(["y"]), folder / "tracks.parquet")
+    with pytest.raises(pp.InputError, match=r"tracks\.parquet: missing required column\(s\) y "):
+        _run(folder, tmp_path / "out")
+
+
+def test_zero_samples_is_an_error_of_the_command(good_tables: Path, tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    pp.add_preprocess_arguments(parser)
+    argv = ["--format", "tables", "--input", str(good_tables), "--output", str(tmp_path), "--no-progress"]
+    with pytest.raises(pp.InputError, match="0 samples from 10 scenarios") as e:
+        pp.run_preprocess_from_args(parser.parse_args([*argv, "--min-history-steps", "99"]))
+    assert "short_history=10" in str(e.value) and str(tmp_path / "manifest.json") in str(e.value)
+    # The manifest is kept, for the reasons of every skipped scenario.
+    assert json.loads((tmp_path / "manifest.json").read_text())["skipped"] == {"short_history": 10}
 
 
 class _Flaky:
@@ -208,6 +253,8 @@ def test_cli_options_build_the_config(tmp_path: Path) -> None:
             "3",
         ]
     )
+    assert pp.config_from_args(parser.parse_args(["--format", "tables", "--input", "x", "--output", "y"])) == CFG
+    assert parser.parse_args(["--format", "tables", "--input", "x", "--output", "y"]).shard == (0, 1)
     cfg = pp.config_from_args(args)
     assert cfg == VectorizeConfig(
         targets="all",
@@ -223,3 +270,5 @@ def test_cli_options_build_the_config(tmp_path: Path) -> None:
     assert args.shard == (1, 2) and args.workers == 3
     with pytest.raises(SystemExit):
         parser.parse_args(["--format", "tables", "--input", "x", "--output", "y", "--shard", "2/2"])
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--format", "tables", "--input", "x", "--output", "y", "--targets", "everything"])

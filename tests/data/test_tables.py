@@ -116,6 +116,27 @@ def test_missing_column_is_invalid(tmp_path: Path) -> None:
     assert isinstance(err, ScenarioError) and err.reason == INVALID and "timestep" in str(err)
 
 
+@pytest.mark.parametrize(("file", "column"), [("tracks.parquet", "timestep"), ("map.parquet", "point_index")])
+def test_keys_name_a_missing_column(tmp_path: Path, file: str, column: str) -> None:
+    write_tables([make_scenario("a")], tmp_path)
+    pq.write_table(pq.read_table(tmp_path / file).drop_columns([column]), tmp_path / file)
+    with pytest.raises(ScenarioError) as e:
+        TableSource(tmp_path).keys()
+    assert e.value.reason == INVALID and str(tmp_path / file) in str(e.value) and column in str(e.value)
+
+
+def test_no_map_file_gives_empty_maps(tmp_path: Path) -> None:
+    write_tables([make_scenario("a")], tmp_path)
+    (tmp_path / "map.parquet").unlink()
+    src = TableSource(tmp_path)
+    assert not src.has_map() and src.keys() == ["a"]
+    (scene,) = list(src.load(["a"]))
+    assert isinstance(scene, Scenario) and scene.map.num_polylines == 0 and scene.tracks.ids == ("ego", "7")
+    (tmp_path / "tracks.parquet").unlink()
+    with pytest.raises(ScenarioError, match=r"tracks\.parquet: file not found"):
+        TableSource(tmp_path).keys()
+
+
 def test_argoverse1_val_tables(shared_data: Path) -> None:
     src = TableSource(shared_data / "argoverse1" / "val")
     keys = src.keys()

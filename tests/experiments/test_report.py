@@ -93,4 +93,25 @@ def test_report_states_the_measured_map_coverage(report_dir: Path, tmp_path: Pat
     section = text.split("## The map the numbers were measured with", 1)[1].split("## Table 5", 1)[0]
     assert "7 scenarios" in section and "54 %" in section and "37 %" in section
     assert "step 49" in section and "60 %" in section and "21 %" in section
+    assert "lacks published lanes" in section
+    coverage.update(lane_recall={"10m": 1.0, "30m": 1.0}, candidate_share_over_3m=[0.0, 0.0, 0.0])
+    (results / "synthetic-map-completeness.json").write_text(json.dumps(coverage))
+    agree = render_report(results, tmp_path / "doc.md", ["synthetic"], command="x")
+    assert "the two maps agree" in agree and "lacks" not in agree
     assert "## The map the numbers" not in (report_dir / "results.md").read_text()
+
+
+def test_a_results_files_notice_is_a_banner(report_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    results = tmp_path / "results"
+    shutil.copytree(report_dir / "results", results)
+    path = next(results.glob("*-ablations.json"))
+    data = json.loads(path.read_text())
+    plain = render_report(results, tmp_path / "doc.md", ["synthetic"], command="x")
+    assert "> **" not in plain
+    data["notice"] = "measured on a broken map: void."
+    path.write_text(json.dumps(data))
+    text = render_report(results, tmp_path / "doc.md", ["synthetic"], command="x")
+    banner = text.split("## How the numbers were produced", 1)[0]
+    assert "ablations:** measured on a broken map: void." in banner

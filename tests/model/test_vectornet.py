@@ -214,3 +214,19 @@ def test_tiny_model_overfits_real_argoverse1_samples(shared_data: Path) -> None:
                          steps=400, lr=1e-2)
     assert min(ades[-30:]) < ades[0] / 10
     assert min(losses[-30:]) < losses[0] / 50
+
+
+def test_coord_scale_is_a_reparametrisation_of_the_first_layer(make_batch: Callable[..., Batch]) -> None:
+    """Dividing the coordinates by s equals multiplying the first layer's coordinate weights by 1/s."""
+    batch = make_batch(4)
+    torch.manual_seed(0)
+    plain = VectorNet(SMALL).eval()
+    scaled = VectorNet(dataclasses.replace(SMALL, coord_scale_m=10.0)).eval()
+    scaled.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        scaled.subgraph.layers[0].linear.weight[:, :4] *= 10.0
+        expected, got = plain(batch), scaled(batch)
+    torch.testing.assert_close(got.trajectories, expected.trajectories, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(got.attention, expected.attention, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="coord_scale_m"):
+        ModelConfig(coord_scale_m=0.0)

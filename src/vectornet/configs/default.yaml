@@ -30,6 +30,7 @@ model:
   attention_logit_scale: null  # a number: learnable multiplier of the attention logits, initialised at it
   lane_skip: 0           # beyond the paper: the decoder also reads the N map polylines nearest the target
   agent_skip: 0          # beyond the paper: the decoder also reads the N other agents nearest the target
+  coord_scale_m: 1.0     # the first subgraph layer reads coordinates in units of this many metres (a reparametrisation)
 train:
   epochs: 25
   batch_size: 64

@@ -21,7 +21,7 @@ from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 from tqdm import tqdm
 
@@ -30,18 +30,29 @@ from vectornet.data.cache import SampleStore
 from vectornet.data.sample import Sample
 from vectornet.data.scenario import Scenario
 from vectornet.data.source import ScenarioSource
+from vectornet.data.tables import MAP_FILE, TableSource
 from vectornet.errors import INVALID, UNREADABLE, ScenarioError
-from vectornet.vectorize.config import VectorizeConfig
+from vectornet.vectorize.config import TARGET_MODES, VectorizeConfig
 from vectornet.vectorize.vectorize import vectorize_scenario
 
 MANIFEST: Final = "manifest.json"
 DEFAULT_CHUNK_SIZE: Final = 256
 MAX_EXAMPLES: Final = 5
 FORMATS: Final = ("tables", "argoverse1", "argoverse2")
+# What an input folder of each format holds (docs/formats.md), for the error when it holds no scenario.
+LAYOUTS: Final = {
+    "tables": "tracks.parquet with at least one row, and map.parquet",
+    "argoverse1": "<seq>.csv files, directly or in data/",
+    "argoverse2": "one <id>/ folder per scenario, with scenario_<id>.parquet and log_map_archive_<id>.json",
+}
 
 
 class CacheConfigError(ValueError):
     """The output folder holds a cache made with a different configuration."""
+
+
+class InputError(ValueError):
+    """The input cannot give any sample: a missing or empty folder, file or required column."""
 
 
 @dataclass(frozen=True)
@@ -275,6 +286,8 @@ def preprocess(
 
     Raises:
         CacheConfigError: ``output_dir`` holds parts of another configuration and ``overwrite`` is off.
+        InputError: ``input_path`` is missing or holds no scenario, or a file every scenario needs is missing
+            or lacks a required column.
         ScenarioError: with ``strict``, the first bad scenario.
         ValueError: bad arguments.
     """
@@ -285,6 +298,7 @@ def preprocess(
         raise ValueError(f"workers and chunk_size must be >= 1, got {workers} and {chunk_size}")
     options = dict(source_options or {})
     in_path = str(input_path)
+    keys = _input_keys(fmt, in_path, options, config)
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     digest = config_hash(fmt, config, chunk_size, options)
@@ -297,7 +311,6 @@ def preprocess(
             )
         _clear(out)
 
-    keys = readers.open_source(fmt, in_path, **options).keys()
     chunks = [tuple(keys[start : start + chunk_size]) for start in range(0, len(keys), chunk_size)]
     total = len(chunks)
     done = _done_reports(out, digest, chunks)
@@ -321,6 +334,25 @@ def preprocess(
     return manifest
 
 
+def _input_keys(fmt: str, in_path: str, options: dict[str, Any], config: VectorizeConfig) -> list[str]:
+    """The source's keys, or an InputError naming what is missing, before any output is written."""
+    folder = Path(in_path)
+    if not folder.is_dir():
+        raise InputError(f"input folder {folder} does not exist")
+    if not any(folder.iterdir()):
+        raise InputError(f"input folder {folder} is empty")
+    source = readers.open_source(fmt, in_path, **options)
+    try:
+        keys = source.keys()
+    except ScenarioError as exc:
+        raise InputError(str(exc)) from exc
+    if isinstance(source, TableSource) and config.include_map and not source.has_map():
+        raise InputError(f"no {MAP_FILE} in {folder}: a tables folder needs one unless the map is left out (--no-map)")
+    if not keys:
+        raise InputError(f"no scenarios in {folder} for --format {fmt}: expected {LAYOUTS[fmt]}")
+    return keys
+
+
 def _run(tasks: list[_Task], workers: int) -> Iterator[dict[str, Any]]:
     if workers == 1 or len(tasks) <= 1:
         yield from map(_process, tasks)
@@ -336,22 +368,35 @@ def _run(tasks: list[_Task], workers: int) -> Iterator[dict[str, Any]]:
 
 # Command line: the CLI owner mounts these on the `vectornet preprocess` subcommand.
 
-_CONFIG_OPTIONS: Final[tuple[tuple[str, str, type, str], ...]] = (
-    ("--targets", "targets", str, "focal, focal_and_scored or all"),
-    ("--target-types", "target_object_types", str, "comma-separated object types eligible in --targets all"),
-    ("--target-min-motion", "target_min_motion_m", float, "--targets all: least motion over the window, m"),
-    ("--map-radius", "map_radius_m", float, "keep map polylines with a point within this distance, m"),
-    ("--agent-radius", "agent_radius_m", float, "keep agents observed within this distance, m"),
-    ("--resample", "map_resample_m", float, "map key point spacing, m"),
-    ("--max-vectors", "max_vectors_per_polyline", int, "split polylines longer than this many vectors"),
-    ("--history-steps", "history_steps", int, "override the history length"),
-    ("--future-steps", "future_steps", int, "override the future length"),
-    ("--current-step", "current_step", int, "override the current step index"),
-    ("--min-history-steps", "min_history_steps", int, "least observed history steps of a target"),
-    ("--heading-min-displacement", "heading_min_displacement_m", float, "shortest displacement for a heading, m"),
+class _Option(NamedTuple):
+    """A vectorization option: its flag, its VectorizeConfig field, the value's type and how help shows it."""
+
+    flag: str
+    name: str
+    kind: type
+    metavar: str | None
+    text: str
+    choices: tuple[str, ...] | None = None
+
+
+_CONFIG_OPTIONS: Final = (
+    _Option("--targets", "targets", str, None, "which tracks become targets", TARGET_MODES),
+    _Option("--target-types", "target_object_types", str, "TYPES",
+            "comma-separated object types eligible in --targets all"),
+    _Option("--target-min-motion", "target_min_motion_m", float, "M", "--targets all: least motion over the window, m"),
+    _Option("--map-radius", "map_radius_m", float, "M", "keep map polylines with a point within this distance, m"),
+    _Option("--agent-radius", "agent_radius_m", float, "M", "keep agents observed within this distance, m"),
+    _Option("--resample", "map_resample_m", float, "M", "map key point spacing, m"),
+    _Option("--max-vectors", "max_vectors_per_polyline", int, "N", "split polylines longer than this many vectors"),
+    _Option("--history-steps", "history_steps", int, "N", "history length in steps (default: the scenario's)"),
+    _Option("--future-steps", "future_steps", int, "N", "future length in steps (default: the scenario's)"),
+    _Option("--current-step", "current_step", int, "N", "index of the current step (default: the history length - 1)"),
+    _Option("--min-history-steps", "min_history_steps", int, "N", "least observed history steps of a target"),
+    _Option("--heading-min-displacement", "heading_min_displacement_m", float, "M",
+            "shortest displacement for a heading, m"),
 )
 _CONFIG_FLAGS: Final[tuple[tuple[str, str, bool, str], ...]] = (
-    ("--no-map", "include_map", False, "drop map polylines"),
+    ("--no-map", "include_map", False, "drop map polylines (a tables folder then needs no map.parquet)"),
     ("--no-agents", "include_agents", False, "drop other agents"),
     ("--partial-future", "require_full_future", False, "allow targets with unobserved future steps (masked)"),
     ("--partial-history", "target_full_window", False,
@@ -373,13 +418,16 @@ def _shard(text: str) -> tuple[int, int]:
 def add_preprocess_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``vectornet preprocess`` options to ``parser``."""
     parser.add_argument("--format", required=True, choices=FORMATS, help="dataset layout")
-    parser.add_argument("--input", required=True, type=Path, help="dataset folder")
-    parser.add_argument("--output", required=True, type=Path, help="cache folder")
-    parser.add_argument("--workers", type=int, default=1, help="worker processes")
-    parser.add_argument("--shard", type=_shard, default=(0, 1), help="I/N: process only chunks with chunk %% N == I")
+    parser.add_argument("--input", required=True, type=Path, metavar="DIR", help="dataset folder")
+    parser.add_argument("--output", required=True, type=Path, metavar="DIR", help="cache folder")
+    parser.add_argument("--workers", type=int, default=1, metavar="N", help="worker processes")
+    # A string default goes through type=_shard too, and shows in --help as it is typed.
+    parser.add_argument("--shard", type=_shard, default="0/1", metavar="I/N",
+                        help="process only chunks with chunk %% N == I")
     parser.add_argument("--strict", action="store_true", help="stop at the first bad scenario")
     parser.add_argument("--overwrite", action="store_true", help="replace a cache made with another configuration")
-    parser.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK_SIZE, help="scenarios per part file")
+    parser.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK_SIZE, metavar="N",
+                        help="scenarios per part file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
         "--source-option",
@@ -389,8 +437,14 @@ def add_preprocess_arguments(parser: argparse.ArgumentParser) -> None:
         help="reader option (value parsed as JSON when it can be), repeatable",
     )
     group = parser.add_argument_group("vectorization")
-    for flag, name, kind, text in _CONFIG_OPTIONS:
-        group.add_argument(flag, dest=f"vz_{name}", type=kind, default=None, help=text)
+    # None marks an option as not given (config_from_args keeps VectorizeConfig's value), so help shows that value.
+    defaults = VectorizeConfig().to_dict()
+    for o in _CONFIG_OPTIONS:
+        default = defaults[o.name]
+        shown = ",".join(default) if isinstance(default, list) else default
+        text = o.text if default is None else f"{o.text} (default: {shown})"
+        group.add_argument(o.flag, dest=f"vz_{o.name}", type=o.kind, default=None, metavar=o.metavar,
+                           choices=o.choices, help=text)
     for flag, name, value, text in _CONFIG_FLAGS:
         group.add_argument(flag, dest=f"vz_{name}", action="store_const", const=value, default=None, help=text)
 
@@ -398,7 +452,7 @@ def add_preprocess_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> VectorizeConfig:
     """The VectorizeConfig of parsed ``add_preprocess_arguments`` options (defaults where not given)."""
     values: dict[str, Any] = {}
-    for name in [n for _, n, _, _ in _CONFIG_OPTIONS] + [n for _, n, _, _ in _CONFIG_FLAGS]:
+    for name in [o.name for o in _CONFIG_OPTIONS] + [n for _, n, _, _ in _CONFIG_FLAGS]:
         value = getattr(args, f"vz_{name}", None)
         if value is not None:
             values[name] = value
@@ -421,7 +475,12 @@ def _source_options(items: Sequence[str]) -> dict[str, Any]:
 
 
 def run_preprocess_from_args(args: argparse.Namespace) -> int:
-    """Run ``vectornet preprocess``; returns the exit status (0 ok, 1 bad scenario in strict mode, 2 usage)."""
+    """Run ``vectornet preprocess``; returns the exit status (0 ok, 1 bad scenario in strict mode).
+
+    Raises:
+        ValueError: bad input or options, e.g. an :class:`InputError`, or a finished cache without a single
+            sample; the CLI reports it in one line and exits 2.
+    """
     try:
         manifest = preprocess(
             args.format,
@@ -439,10 +498,12 @@ def run_preprocess_from_args(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"vectornet preprocess: {exc}", file=sys.stderr)
         return 1
-    except ValueError as exc:
-        print(f"vectornet preprocess: {exc}", file=sys.stderr)
-        return 2
     skipped = ", ".join(f"{k}={v}" for k, v in manifest["skipped"].items()) or "none"
+    if manifest["complete"] and manifest["samples"] == 0:
+        examples = manifest["skipped_examples"]
+        first = f"; first: {' '.join(examples[0]['message'].split())}" if examples else ""
+        raise InputError(f"0 samples from {manifest['scenarios']} scenarios of {args.input} (skipped: {skipped}"
+                         f"{first}); report in {Path(args.output) / MANIFEST}")
     print(
         f"{manifest['samples']} samples from {manifest['scenarios']} scenarios "
         f"(chunks {manifest['chunks_done']}/{manifest['chunks_total']}, skipped: {skipped}) in {args.output}"

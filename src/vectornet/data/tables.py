@@ -152,7 +152,7 @@ def _any_between(sorted_keys: Sequence[str], lo: str, hi: str) -> bool:
 def _present(names: Sequence[str], required: Sequence[str], optional: Sequence[str], path: Path) -> list[str]:
     missing = [c for c in required if c not in names]
     if missing:
-        raise ScenarioError(INVALID, f"missing required column(s) {missing}", path=str(path))
+        raise ScenarioError(INVALID, f"missing required column(s) {', '.join(missing)}", path=str(path))
     return [*required, *(c for c in optional if c in names)]
 
 
@@ -251,7 +251,8 @@ class TableSource:
     """Scenarios stored as ``tracks.parquet`` + ``map.parquet`` in one folder.
 
     Keys are the distinct ``scenario_id`` values of ``tracks.parquet``, sorted. Construction only stores
-    the path, so a source is cheap to re-open inside worker processes.
+    the path, so a source is cheap to re-open inside worker processes. Without ``map.parquet`` every
+    scenario has an empty map (for a vectorization without the map).
 
     Args:
         path: the folder holding both files.
@@ -263,12 +264,24 @@ class TableSource:
         self._map = _Parquet(self.path / MAP_FILE)
         self._keys: list[str] | None = None
 
+    def has_map(self) -> bool:
+        """Whether the folder holds ``map.parquet``."""
+        return self._map.path.is_file()
+
     def keys(self) -> list[str]:
-        """All scenario ids in ``tracks.parquet``, sorted; raises ScenarioError if the file is unreadable."""
+        """All scenario ids in ``tracks.parquet``, sorted.
+
+        Raises:
+            ScenarioError: ``tracks.parquet`` is missing, a file is unreadable or lacks a required column;
+                such a file would fail every scenario, so it is named before any is read.
+        """
         if self._keys is None:
+            if not self._tracks.path.is_file():
+                raise ScenarioError(UNREADABLE, "file not found", path=str(self._tracks.path))
             f = self._tracks.file
-            if "scenario_id" not in f.schema_arrow.names:
-                raise ScenarioError(INVALID, "missing required column 'scenario_id'", path=str(self._tracks.path))
+            _present(self._tracks.names, TRACK_COLUMNS, (), self._tracks.path)
+            if self.has_map():
+                _present(self._map.names, MAP_COLUMNS, (), self._map.path)
             try:
                 ids = f.read(columns=["scenario_id"]).column("scenario_id")
             except (OSError, pa.ArrowException) as exc:
@@ -291,7 +304,7 @@ class TableSource:
             position = {key: i for i, key in enumerate(dict.fromkeys(keys))}
             unique = list(position)
             track_part = self._read_tracks(unique)
-            map_part = self._read_map(unique)
+            map_part = self._read_map(unique) if self.has_map() else None
         except ScenarioError as err:
             for key in keys:
                 yield err.located(scenario_id=key)
@@ -300,7 +313,8 @@ class TableSource:
             i = position[key]
             try:
                 tracks, city = track_part(i, key)
-                scenario = Scenario(key, tracks, map_part(i, key), hz, history, future, city, source)
+                lines = map_part(i, key) if map_part is not None else MapPolylines.empty()
+                scenario = Scenario(key, tracks, lines, hz, history, future, city, source)
                 scenario.validate()
             except ScenarioError as err:
                 yield err.located(path=str(self.path))

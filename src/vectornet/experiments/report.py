@@ -1,4 +1,4 @@
-"""One command from data to ``docs/results.md``: baselines, ablations, FLOPs, curves, findings.
+"""One command from data to the results report (``docs/results.md``): baselines, ablations, FLOPs, curves, findings.
 
 Results are JSON under the results folder (``<dataset>-baselines.json``, ``<dataset>-ablations.json``,
 ``flops.json``), each with the command, data, protocol, schedule and hardware that produced it; the markdown
@@ -62,7 +62,7 @@ class ExperimentSetup:
 
     Attributes:
         data_root: folder with ``argoverse1/`` and ``waymo/`` (the shared data layout).
-        results_dir: JSON and PNG results (``docs/results``).
+        results_dir: JSON and PNG results (the committed ones: ``docs/results``).
         work_dir: caches and run folders (checkpoints, metrics.csv); outside git.
         schedule: the training schedule of every trained method.
         convnet_cells: the ConvNet variants to train.
@@ -234,12 +234,12 @@ def run_dataset_ablations(setup: ExperimentSetup, dataset: str, cells: list[Abla
     return out
 
 
-def run_flops(setup: ExperimentSetup) -> dict[str, Any]:
-    """Compute Table 4's FLOPs and parameters and write ``<results>/flops.json``."""
+def run_flops(results_dir: Path, command: str = "") -> dict[str, Any]:
+    """Compute Table 4's FLOPs and parameters and write ``<results_dir>/flops.json`` (``command`` made it)."""
     out = flops_table()
-    out["provenance"] = {"command": setup.command, "hardware": hardware(),
+    out["provenance"] = {"command": command, "hardware": hardware(),
                          "data": "paper_average_sample (the paper's average in-house scene)"}
-    write_json(setup.results_dir / FLOPS_JSON, out)
+    write_json(results_dir / FLOPS_JSON, out)
     return out
 
 
@@ -255,6 +255,16 @@ def load_results(results_dir: Path, datasets: Sequence[str]) -> tuple[dict[str, 
         results[d] = entry
     flops_path = results_dir / FLOPS_JSON
     return results, read_json(flops_path) if flops_path.is_file() else {}
+
+
+def notice_lines(results: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """A quoted banner per results file that carries a ``notice`` (why its numbers are void, say)."""
+    lines: list[str] = []
+    for d, entry in results.items():
+        for kind, data in entry.items():
+            if data.get("notice"):
+                lines += ["", f"> **{DATASET_LABELS.get(d, d)} {kind}:** {data['notice']}"]
+    return lines
 
 
 # Findings.
@@ -424,6 +434,10 @@ def _train_size_note(res: Mapping[str, Any], dataset: str) -> str:
             f"{scene_text}).{steps}")
 
 
+# Lane recall and precision at or above this: the dataset's map and the published one hold the same lanes.
+COMPLETE_MAP: Final = 0.95
+
+
 def map_coverage_lines(results_dir: Path, datasets: Sequence[str]) -> list[str]:
     """One paragraph per dataset with a map-completeness file: the context the map rows were trained with."""
     lines: list[str] = []
@@ -434,16 +448,17 @@ def map_coverage_lines(results_dir: Path, datasets: Sequence[str]) -> list[str]:
         m = read_json(path)
         steps = list(m["steps"])
         last = len(steps) - 1
+        recall, precision = m["lane_recall"]["30m"], m["lane_precision"]["30m"]
+        verdict = ("the two maps agree" if min(recall, precision) >= COMPLETE_MAP
+                   else "the dataset's map lacks published lanes" if recall < precision
+                   else "the dataset's map holds lanes the published one lacks")
         lines += [
             f"- {DATASET_LABELS.get(d, d)}: measured on the {m['scenarios']} scenarios that have the published map "
             f"too (`{m['command']}`), the dataset's map holds {100 * m['lane_recall']['10m']:.0f} % of the published "
-            f"lanes within 10 m of the focal agent and {100 * m['lane_recall']['30m']:.0f} % within 30 m (lane "
-            f"precision {m['lane_precision']['30m']:.2f}: lanes are missing, not misplaced). The focal agent's "
-            f"position at step {steps[last]} is more than 3 m from every lane in "
-            f"{100 * m['candidate_share_over_3m'][last]:.0f} % of them with the dataset's map, against "
-            f"{100 * m['reference_share_over_3m'][last]:.0f} % with the published one. A map without the lanes a "
-            "vehicle drives onto cannot show where it goes, so the map-context findings above are measured with "
-            "part of the map missing.",
+            f"lanes within 10 m of the focal agent and {100 * recall:.0f} % within 30 m (lane precision "
+            f"{precision:.2f}: {verdict}). The focal agent's position at step {steps[last]} is more than 3 m from "
+            f"every lane in {100 * m['candidate_share_over_3m'][last]:.0f} % of them with the dataset's map, against "
+            f"{100 * m['reference_share_over_3m'][last]:.0f} % with the published one.",
         ]
     return ["## The map the numbers were measured with", "", *lines, ""] if lines else []
 
@@ -469,6 +484,7 @@ def render_report(results_dir: Path, doc_path: Path, datasets: Sequence[str], *,
         "## How the numbers were produced",
         "",
     ]
+    lines[1:1] = notice_lines(results)
     for d in present:
         lines += [f"### {DATASET_LABELS.get(d, d)}", "", *_provenance_lines(results[d]),
                   f"- {_train_size_note(results[d], d)}", ""]
@@ -523,17 +539,25 @@ def run_report(setup: ExperimentSetup, doc_path: Path, datasets: Sequence[str], 
 
     Args:
         setup: data, schedule and output folders.
-        doc_path: the markdown file to write (``docs/results.md``).
+        doc_path: the markdown file to write (the committed one: ``docs/results.md``).
         datasets: datasets to run and report.
         reuse: keep results files that already exist instead of rerunning them.
         render_only: run nothing; render from the existing files.
+
+    Raises:
+        FileNotFoundError: ``render_only`` and ``setup.results_dir`` holds no results file of these datasets.
     """
-    if not render_only:
+    if render_only:
+        results, flops = load_results(setup.results_dir, datasets)
+        if not flops and not any(results.values()):
+            raise FileNotFoundError(f"no results of {', '.join(datasets)} in {setup.results_dir} to render "
+                                    "(the committed ones: --results-dir docs/results)")
+    else:
         for d in datasets:
             if not (reuse and results_path(setup.results_dir, d, BASELINES_JSON).is_file()):
                 run_dataset_baselines(setup, d)
             if not (reuse and results_path(setup.results_dir, d, ABLATIONS_JSON).is_file()):
                 run_dataset_ablations(setup, d)
         if not (reuse and (setup.results_dir / FLOPS_JSON).is_file()):
-            run_flops(setup)
+            run_flops(setup.results_dir, setup.command)
     return render_report(setup.results_dir, doc_path, datasets, command=setup.command)

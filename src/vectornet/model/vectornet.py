@@ -33,7 +33,7 @@ from vectornet.model.neighbours import (
 )
 from vectornet.model.node_completion import NodeCompletionHead, sample_node_mask
 from vectornet.model.subgraph import PolylineSubgraph
-from vectornet.vectorize.features import NUM_FEATURES
+from vectornet.vectorize.features import NUM_FEATURES, Y_END
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,8 @@ class ModelConfig:
       value (absorbable into ``P_Q``); without it the attention stayed uniform on Argoverse 1 (docs/model.md).
     * ``lane_skip`` / ``agent_skip``: the decoder also reads the features of the ``lane_skip`` map polylines and
       of the ``agent_skip`` other agents nearest the target (:mod:`vectornet.model.neighbours`); 0 is off.
+    * ``coord_scale_m``: the coordinate columns are divided by this many metres before the first subgraph layer,
+      an exact reparametrisation of its weights that only changes the starting point (docs/model.md); 1 is off.
 
     :meth:`paper` returns the paper's model exactly (all of these off).
     """
@@ -81,6 +83,7 @@ class ModelConfig:
     attention_logit_scale: float | None = None
     lane_skip: int = 0
     agent_skip: int = 0
+    coord_scale_m: float = 1.0
     hz: float = 10.0
 
     def __post_init__(self) -> None:
@@ -100,6 +103,8 @@ class ModelConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"ModelConfig.{name} must be a non-negative integer, got {value!r}")
+        if not self.coord_scale_m > 0.0:
+            raise ValueError(f"ModelConfig.coord_scale_m must be > 0, got {self.coord_scale_m}")
         if self.attention_logit_scale is not None and not self.attention_logit_scale > 0.0:
             raise ValueError(f"ModelConfig.attention_logit_scale must be > 0 or None, got {self.attention_logit_scale}")
 
@@ -172,7 +177,10 @@ class VectorNet(nn.Module):
                 f"batch vectors have {batch.vectors.shape[-1]} features, the model expects {self.config.in_features}"
             )
         num_scenes = batch.num_scenes
-        polylines = F.normalize(self.subgraph(batch.vectors, batch.vector_polyline, batch.num_polylines), dim=1)
+        vectors = batch.vectors
+        if self.config.coord_scale_m != 1.0:
+            vectors = torch.cat([vectors[:, : Y_END + 1] / self.config.coord_scale_m, vectors[:, Y_END + 1 :]], dim=1)
+        polylines = F.normalize(self.subgraph(vectors, batch.vector_polyline, batch.num_polylines), dim=1)
         layout = SceneLayout.build(batch.polyline_scene, batch.polyline_offsets)
         # Read before node completion zeroes the masked rows: the decoder's inputs do not depend on the mask.
         neighbours = self._neighbours(polylines, batch, layout)

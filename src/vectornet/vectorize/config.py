@@ -5,9 +5,10 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Literal
+from typing import Any, Final, Literal, get_args
 
 TargetMode = Literal["focal", "focal_and_scored", "all"]
+TARGET_MODES: Final[tuple[str, ...]] = get_args(TargetMode)
 
 
 @dataclass(frozen=True)

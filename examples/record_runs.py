@@ -1,0 +1,130 @@
+r"""Commit training runs as data: re-evaluate each run's ``best.pt`` and write one JSON with its provenance.
+
+Usage::
+
+    python examples/record_runs.py --output docs/results/argoverse1-val-vectornet.json \
+        --group vectornet runs/a runs/a-seed1 --group no_context runs/a-none \
+        --command "vectornet train ..." [--command ...]
+
+Every run folder is one seed of its group. For each run the JSON holds the metrics of ``best.pt`` on the run's
+own validation cache (re-measured here, not read from the log), its seed, its whole resolved config, the
+best epoch and the per-epoch validation curve, and each cache's preprocess manifest (input folder, format and
+vectorization config), so the numbers can be traced to the data and the command that produced them. Each group
+also gets the mean, minimum and maximum over its seeds, and how much lower (relatively) the first group's mean DE@3s is
+than its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import statistics
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Final
+
+import torch
+import yaml
+
+from vectornet.data.cache import SampleStore
+from vectornet.train.checkpoint import load_model
+from vectornet.train.evaluate import evaluate_constant_velocity, evaluate_model, headline_metrics
+
+KEYS: Final = ("ADE", "DE@1s", "DE@2s", "DE@3s")
+
+
+def _manifest(cache: str) -> dict[str, Any]:
+    path = Path(cache) / "manifest.json"
+    manifest = json.loads(path.read_text())
+    return {"path": cache, **{k: manifest[k] for k in ("input", "format", "samples", "scenarios", "config")}}
+
+
+def _as_list(value: Any) -> list[str]:
+    return [str(v) for v in value] if isinstance(value, list) else [str(value)]
+
+
+def _curve(run_dir: Path) -> list[dict[str, float]]:
+    with (run_dir / "metrics.csv").open(newline="") as f:
+        return [{k: float(v) for k, v in row.items() if k == "epoch" or k.startswith("val_") or k == "seconds"}
+                for row in csv.DictReader(f)]
+
+
+def record_run(run_dir: Path) -> dict[str, Any]:
+    """The re-measured metrics and the provenance of one run folder."""
+    config = yaml.safe_load((run_dir / "config.yaml").read_text())
+    model, state = load_model(run_dir / "best.pt")
+    val = str(config["data"]["val"])
+    store = SampleStore.load(val)
+    metrics = headline_metrics(evaluate_model(model, store, hz=float(config["data"]["hz"])).compute())
+    curve = _curve(run_dir)
+    best = min(curve, key=lambda row: row["val_DE@3s"])
+    return {
+        "run_dir": str(run_dir),
+        "seed": int(config["train"]["seed"]),
+        "metrics": metrics,
+        "best_epoch": int(best["epoch"]),
+        "epochs": len(curve),
+        "train_seconds": sum(row["seconds"] for row in curve),
+        "checkpoint_epoch": int(state.get("epoch", best["epoch"])),
+        "config": config,
+        "train_data": [_manifest(c) for c in _as_list(config["data"]["train"])],
+        "val_data": _manifest(val),
+        "curve": curve,
+    }
+
+
+def _summary(runs: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    return {k: {"mean": statistics.fmean(r["metrics"][k] for r in runs),
+                "min": min(r["metrics"][k] for r in runs),
+                "max": max(r["metrics"][k] for r in runs)} for k in KEYS}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--output", type=Path, required=True, help="JSON file to write")
+    parser.add_argument("--group", nargs="+", action="append", required=True, metavar=("NAME", "RUN_DIR"),
+                        help="a group name, then its run folders (one per seed); repeatable")
+    parser.add_argument("--command", action="append", default=[], help="a command that produced the runs")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads for the re-evaluation")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    groups: dict[str, Any] = {}
+    for name, *dirs in args.group:
+        if not dirs:
+            parser.error(f"--group {name} names no run folder")
+        runs = [record_run(Path(d)) for d in dirs]
+        groups[name] = {"seeds": [r["seed"] for r in runs], "summary": _summary(runs), "runs": runs}
+    first = next(iter(groups.values()))
+    reference = first["summary"]["DE@3s"]["mean"]
+    for group in groups.values():
+        group["first_group_DE@3s_reduction"] = 1.0 - reference / group["summary"]["DE@3s"]["mean"]
+    val = first["runs"][0]["config"]["data"]["val"]
+    baseline = headline_metrics(evaluate_constant_velocity(SampleStore.load(str(val))).compute())
+    result = {
+        "groups": groups,
+        "constant_velocity": {"val_data": str(val), "metrics": baseline},
+        "provenance": {
+            "commands": args.command,
+            "recorded_by": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
+            "hardware": f"{platform.machine()} CPU, {os.cpu_count()} cores; torch {torch.__version__}",
+        },
+    }
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.output.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=1) + "\n")
+    tmp.replace(args.output)
+    for name, group in groups.items():
+        s = group["summary"]
+        print(f"{name}: seeds {group['seeds']}, " + ", ".join(f"{k} {s[k]['mean']:.3f}" for k in KEYS)
+              + f" (DE@3s {s['DE@3s']['min']:.3f}-{s['DE@3s']['max']:.3f})")
+    print("constant velocity: " + ", ".join(f"{k} {baseline[k]:.3f}" for k in KEYS))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,37 @@
+"""The argument parser and help layout shared by ``vectornet`` and ``python -m vectornet.experiments.cli``."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Final, NoReturn
+
+EXIT_USAGE: Final = 2
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line naming the option or value.
+
+    Subparsers take the class of their parent, so every subcommand reports errors this way.
+    """
+
+    def error(self, message: str) -> NoReturn:
+        """Print ``message`` in one line and exit with EXIT_USAGE."""
+        # The full usage of a subcommand runs to a screen; the error would scroll out of sight under it.
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the examples' layout and shows each option's default once.
+
+    No default is shown for a flag, for an option whose default is None or an empty list (it has no value
+    unless given), or where the help text already says what the default is.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        default = action.default
+        if (action.help is None or "(default" in action.help or action.nargs == 0 or default is None
+                or default == [] or default is argparse.SUPPRESS):
+            return action.help
+        shown = " ".join(map(str, default)) if isinstance(default, list | tuple) else str(default)
+        # The help text is %-formatted by argparse.
+        return f"{action.help} (default: {shown.replace('%', '%%')})"
