@@ -180,3 +180,45 @@ def test_ensemble_averages_the_members_most_likely_trajectories() -> None:
     # The distance is convex, so the average's error is at most the members' mean error.
     second = ensemble.metrics_of(trajectories[1], batches, 10.0)
     assert mean["DE@3s"] <= (alone["DE@3s"] + second["DE@3s"]) / 2 + 1e-9
+
+
+def test_record_runs_re_measures_each_seed_and_records_its_provenance(tmp_path: Path) -> None:
+    import json
+
+    from vectornet.cli import main
+    from vectornet.data.tables import write_tables
+
+    record = _load("record_runs")
+    tables = tmp_path / "tables"
+    write_tables([generate_scenario(i, 0) for i in range(4)], tables)
+    caches = {}
+    for name, flags in (("map", []), ("none", ["--no-map", "--no-agents"])):
+        caches[name] = tmp_path / f"cache-{name}"
+        assert main(["-q", "preprocess", "--format", "tables", "--input", str(tables), "--output", str(caches[name]),
+                     "--targets", "all", "--no-progress", *flags]) == 0
+    tiny = ["--set", "model.hidden=16", "--set", "model.global_width=16", "--set", "model.decoder_hidden=16",
+            "--set", "train.epochs=2", "--set", "train.batch_size=16", "--set", "train.tensorboard=false",
+            "--set", "train.progress=false", "--set", "train.num_threads=1"]
+    runs = {}
+    for name, seed in (("map", 0), ("map", 1), ("none", 0)):
+        runs[name, seed] = tmp_path / f"run-{name}-{seed}"
+        cache = str(caches[name])
+        assert main(["-q", "train", "--train", cache, "--val", cache, "--run-dir", str(runs[name, seed]),
+                     "--set", f"train.seed={seed}", *tiny]) == 0
+    out = tmp_path / "result.json"
+    assert record.main(["--output", str(out), "--group", "vectornet", str(runs["map", 0]), str(runs["map", 1]),
+                        "--group", "no_context", str(runs["none", 0]), "--command", "the training command"]) == 0
+    result = json.loads(out.read_text())
+    group = result["groups"]["vectornet"]
+    assert group["seeds"] == [0, 1]
+    first, second = group["runs"]
+    assert first["metrics"]["DE@3s"] != second["metrics"]["DE@3s"]
+    logged = min(row["val_DE@3s"] for row in first["curve"])
+    assert first["metrics"]["DE@3s"] == pytest.approx(logged, rel=1e-5)
+    assert group["summary"]["DE@3s"]["min"] <= group["summary"]["DE@3s"]["mean"] <= group["summary"]["DE@3s"]["max"]
+    assert first["train_data"][0]["input"] == str(tables) and first["config"]["train"]["seed"] == 0
+    none = result["groups"]["no_context"]["summary"]["DE@3s"]["mean"]
+    assert result["groups"]["no_context"]["first_group_DE@3s_reduction"] == pytest.approx(
+        1 - group["summary"]["DE@3s"]["mean"] / none)
+    assert result["provenance"]["commands"] == ["the training command"]
+    assert set(result["constant_velocity"]["metrics"]) >= {"ADE", "DE@1s", "DE@2s", "DE@3s"}
