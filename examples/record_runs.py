@@ -28,10 +28,11 @@ from pathlib import Path
 from typing import Any, Final
 
 import torch
-import yaml
 
 from vectornet.data.cache import SampleStore
+from vectornet.experiments.report import write_json
 from vectornet.train.checkpoint import load_model
+from vectornet.train.config import load_config
 from vectornet.train.evaluate import evaluate_constant_velocity, evaluate_model, headline_metrics
 
 KEYS: Final = ("ADE", "DE@1s", "DE@2s", "DE@3s")
@@ -55,23 +56,23 @@ def _curve(run_dir: Path) -> list[dict[str, float]]:
 
 def record_run(run_dir: Path) -> dict[str, Any]:
     """The re-measured metrics and the provenance of one run folder."""
-    config = yaml.safe_load((run_dir / "config.yaml").read_text())
+    config = load_config(run_dir / "config.yaml")
     model, state = load_model(run_dir / "best.pt")
-    val = str(config["data"]["val"])
+    val = str(config.data.val)
     store = SampleStore.load(val)
-    metrics = headline_metrics(evaluate_model(model, store, hz=float(config["data"]["hz"])).compute())
+    metrics = headline_metrics(evaluate_model(model, store, hz=config.data.hz).compute())
     curve = _curve(run_dir)
     best = min(curve, key=lambda row: row["val_DE@3s"])
     return {
         "run_dir": str(run_dir),
-        "seed": int(config["train"]["seed"]),
+        "seed": config.train.seed,
         "metrics": metrics,
         "best_epoch": int(best["epoch"]),
         "epochs": len(curve),
         "train_seconds": sum(row["seconds"] for row in curve),
         "checkpoint_epoch": int(state.get("epoch", best["epoch"])),
-        "config": config,
-        "train_data": [_manifest(c) for c in _as_list(config["data"]["train"])],
+        "config": config.to_dict(),
+        "train_data": [_manifest(c) for c in _as_list(config.data.train)],
         "val_data": _manifest(val),
         "curve": curve,
     }
@@ -114,10 +115,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "hardware": f"{platform.machine()} CPU, {os.cpu_count()} cores; torch {torch.__version__}",
         },
     }
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.output.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    tmp.replace(args.output)
+    write_json(args.output, result)
     for name, group in groups.items():
         s = group["summary"]
         print(f"{name}: seeds {group['seeds']}, " + ", ".join(f"{k} {s[k]['mean']:.3f}" for k in KEYS)
