@@ -9,7 +9,7 @@ Prints, for the validation store:
 
 * the global attention of each target over its scene: the mean largest weight, the mean entropy as a fraction
   of the uniform distribution's (1.0 means the target's global feature is the mean of every value vector),
-  and the mean share of the weight on map polylines;
+  the mean share of the weight on map polylines and on the target's own polyline;
 * the DE@3s error split along and across the target's true final heading;
 * DE@3s of the model and of constant velocity, split by how far the true 3 s endpoint lies from the nearest map
   vector point the model sees (a map that does not cover the future cannot help there), by how far the target
@@ -45,7 +45,7 @@ SPEED_CHANGE_BINS_MPS: Final = (-float("inf"), -3.0, -1.0, 1.0, 3.0, float("inf"
 
 
 def attention_summary(model: Any, batch: Batch) -> dict[str, float]:
-    """Mean largest weight, mean entropy / log(polylines) and mean weight on map polylines, over the targets."""
+    """Mean largest weight, entropy / log(polylines), weight on map polylines and on the target's own polyline."""
     with torch.no_grad():
         weights = model(batch).attention
     scene = batch.polyline_scene
@@ -60,6 +60,8 @@ def attention_summary(model: Any, batch: Batch) -> dict[str, float]:
         "largest_weight": float(largest.mean()),
         "entropy_of_uniform": float((entropy.double() / uniform).mean()),
         "map_share": float(map_share.mean()),
+        # The paper's decoder reads only this mix: what it does not give the target itself, its motion must bypass.
+        "own_share": float(weights[batch.target_polyline].mean()),
     }
 
 

@@ -167,3 +167,49 @@ def test_trajectory_loss_picks_the_nll() -> None:
     torch.testing.assert_close(got, laplace_nll(traj[:, 0], log_scale[:, 0], future).mean())
     with pytest.raises(ValueError, match="unknown trajectory NLL"):
         trajectory_loss(prediction(traj, log_scale), future, valid, nll="cauchy")
+
+
+def test_winner_is_the_mode_with_the_smallest_final_displacement() -> None:
+    from vectornet.losses import winning_mode
+
+    future = torch.zeros(1, 4, 2)
+    close_overall = torch.full((4, 2), 0.3)  # the smaller mean displacement, endpoint 0.42 off
+    good_end = torch.tensor([[3.0, 0.0], [3.0, 0.0], [3.0, 0.0], [0.1, 0.0]])  # endpoint 0.1 off
+    traj = torch.stack([close_overall, good_end])[None]
+    valid = torch.ones(1, 4, dtype=torch.bool)
+    assert winning_mode(traj, future, valid).tolist() == [1]
+    logits = torch.zeros(1, 2)
+    loss = trajectory_loss(prediction(traj, torch.zeros(1, 2, 4), logits), future, valid)
+    expected = gaussian_nll(good_end, torch.zeros(4), future[0]).mean() + math.log(2.0)
+    torch.testing.assert_close(loss, expected)
+    # The last *valid* step decides: with the final step unobserved, mode 0 ends closer at step 2.
+    valid[0, 3] = False
+    assert winning_mode(traj, future, valid).tolist() == [0]
+    # A target without any valid step gets mode 0 and no loss.
+    assert winning_mode(traj, future, torch.zeros(1, 4, dtype=torch.bool)).tolist() == [0]
+
+
+def test_training_winner_is_the_mode_the_metric_scores() -> None:
+    from vectornet.losses import winning_mode
+    from vectornet.metrics import MetricAccumulator
+
+    rng = np.random.default_rng(0)
+    n, k, t = 64, 6, 30
+    gt = np.cumsum(rng.normal(size=(n, t, 2)), axis=1)
+    traj = gt[:, None] + rng.normal(scale=2.0, size=(n, k, t, 2))
+    valid = rng.random((n, t)) > 0.2
+    valid[:, 0] = True
+    best = winning_mode(torch.from_numpy(traj), torch.from_numpy(gt), torch.from_numpy(valid)).numpy()
+    acc = MetricAccumulator()
+    # Equal probabilities keep the model's mode order, so the metric's pick is comparable index for index.
+    acc.update(traj, gt, valid, np.full((n, k), 1 / k), ["s"] * n, [str(i) for i in range(n)])
+    chosen_fde = np.array([row["minFDE@6"] for row in acc.rows()])
+    last = t - 1 - np.argmax(valid[:, ::-1], axis=1)
+    winner_fde = np.linalg.norm(traj[np.arange(n), best, last] - gt[np.arange(n), last], axis=-1)
+    np.testing.assert_allclose(winner_fde, chosen_fde, rtol=0, atol=1e-12)
+
+
+def test_mismatched_horizon_is_a_clear_error() -> None:
+    pred = prediction(torch.zeros(1, 1, 30, 2), torch.zeros(1, 1, 30))
+    with pytest.raises(ValueError, match="predicts 30 future steps but the data has 60"):
+        trajectory_loss(pred, torch.zeros(1, 60, 2), torch.ones(1, 60, dtype=torch.bool))

@@ -1,4 +1,4 @@
-"""The ``vectornet`` command line: preprocess, train, evaluate, predict, visualize, demo, experiment."""
+"""The ``vectornet`` command line: preprocess, train, evaluate, predict, submit, visualize, demo, experiment."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from vectornet.argparsing import EXIT_USAGE, ArgumentParser, HelpFormatter
-from vectornet.errors import CheckpointError
+from vectornet.errors import CheckpointError, MissingExtraError
 from vectornet.train.config import ConfigError
 from vectornet.vectorize.config import TARGET_MODES
 
@@ -37,19 +37,39 @@ _EVALUATE_EXAMPLES: Final = """examples:
   vectornet evaluate --checkpoint runs/av1/best.pt --data caches/av1-val --baseline constant_velocity
   # the baseline alone
   vectornet evaluate --data caches/av1-val --baseline constant_velocity --output eval/cv
+  # the exported model (vectornet export) run by ONNX Runtime: the same numbers within 1e-4 m
+  vectornet evaluate --runtime onnxruntime --checkpoint model.onnx --data caches/av1-val --output eval/onnx
 """
 _PREDICT_EXAMPLES: Final = """examples:
   # map-frame trajectories as Parquet: scenario_id, track_id, mode, probability, step, x, y, scale
   vectornet predict --checkpoint runs/av1/best.pt --data caches/av1-val --output predictions.parquet
+  # the same with the exported model (vectornet export) run by ONNX Runtime
+  vectornet predict --runtime onnxruntime --checkpoint model.onnx --data caches/av1-val --output predictions.parquet
+"""
+_EXPORT_EXAMPLES: Final = """examples:
+  # one ONNX graph, any number of targets, polylines, vectors and history steps (docs/model.md, "Export")
+  vectornet export --checkpoint runs/av1/best.pt --format onnx --output model.onnx
+  # run it with ONNX Runtime in place of PyTorch
+  vectornet evaluate --runtime onnxruntime --checkpoint model.onnx --data caches/av1-val
+"""
+_SUBMIT_EXAMPLES: Final = """examples:
+  # Argoverse 2: the focal and scored tracks of the test split, K=6 (docs/formats.md, "Submissions")
+  vectornet preprocess --format argoverse2 --input av2/test --output caches/av2-test --targets focal_and_scored
+  vectornet submit --format argoverse2 --checkpoint runs/av2/best.pt --data caches/av2-test --output submission.parquet
+  # Argoverse 1: the focal agent of every test sequence, 30 steps
+  vectornet submit --format argoverse1 --checkpoint runs/av1-k6/best.pt --data caches/av1-test --output av1.h5
 """
 _VISUALIZE_EXAMPLES: Final = """examples:
   vectornet visualize --checkpoint runs/av1/best.pt --data caches/av1-val --output pictures --count 8
   vectornet visualize --checkpoint runs/av1/best.pt --data caches/av1-val --scenario 12345
 """
 _DEMO_EXAMPLES: Final = """examples:
-  vectornet demo                                 # ~3,000 synthetic scenes, a few minutes on CPU
-  vectornet demo --output /tmp/demo --minutes 3  # a shorter training budget
-  vectornet demo --scenes 300 --test-scenes 60 --epochs 2
+  # 2,000 synthetic training scenes, 3 epochs, 1 thread: under 10 min on 2 idle CPU cores, the same
+  # numbers on a busy machine (only later)
+  vectornet demo
+  vectornet demo --scenes 3000 --epochs 6     # more scenes and epochs: lower errors, ~2.5x as long
+  vectornet demo --threads 2                  # faster on an idle machine; numbers differ slightly from 1 thread's
+  vectornet demo --scenes 300 --test-scenes 60 --epochs 2 --output /tmp/demo   # a quick look
 """
 _PREPROCESS_EXAMPLES: Final = """examples:
   vectornet preprocess --format tables --input ../shared/data/argoverse1/train --output caches/av1-train
@@ -65,18 +85,28 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def _add_data_args(p: argparse.ArgumentParser) -> None:
+    from vectornet.data.synthetic.config import PROTOCOLS as SYNTHETIC_PROTOCOLS
+
     p.add_argument("--data", type=Path, metavar="CACHE",
                    help="preprocessed cache directory (vectornet preprocess output)")
     p.add_argument("--synthetic", type=int, default=0, metavar="N",
                    help="instead of --data, generate N synthetic scenes in memory")
     p.add_argument("--seed", type=int, default=1, help="seed of --synthetic scenes")
     p.add_argument("--targets", default="all", choices=TARGET_MODES, help="targets of --synthetic scenes")
+    p.add_argument("--synthetic-protocol", default="argoverse1", choices=SYNTHETIC_PROTOCOLS,
+                   help="time split of --synthetic scenes: argoverse1 (2 s + 3 s) or argoverse2 (5 s + 6 s), 10 Hz")
 
 
 def _add_model_args(p: argparse.ArgumentParser, *, required: bool = True) -> None:
+    from vectornet.export import RUNTIMES
+
     p.add_argument("--checkpoint", type=Path, required=required, metavar="FILE",
-                   help="checkpoint (best.pt / last.pt of a run)")
+                   help="checkpoint (best.pt / last.pt of a run); with --runtime onnxruntime, the .onnx file of "
+                        "vectornet export")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where the model runs")
+    p.add_argument("--runtime", default="torch", choices=RUNTIMES,
+                   help="torch: the checkpoint in PyTorch; onnxruntime: the exported .onnx in ONNX Runtime "
+                        "(pip install 'vectornet[onnx]'; fp32 only)")
 
 
 def _add_batch_size_arg(p: argparse.ArgumentParser) -> None:
@@ -130,7 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline", choices=["constant_velocity"], help="also evaluate this baseline")
     p.add_argument("--output", type=Path, default=Path("evaluation"), metavar="DIR",
                    help="metrics.json + per_scenario.csv")
-    p.add_argument("--hz", type=float, default=10.0, help="sampling rate of the trajectories")
+    p.add_argument("--hz", type=float, default=None,
+                   help="sampling rate of the trajectories (default: the data's; a different one is an error)")
 
     p = add("predict", "write map-frame predictions as Parquet", _PREDICT_EXAMPLES)
     _add_model_args(p)
@@ -139,6 +170,27 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data_args(p)
     p.add_argument("--output", type=Path, default=Path("predictions.parquet"), metavar="PARQUET",
                    help="the predictions file")
+
+    p = add("submit", "write a leaderboard submission file (Argoverse 2 Parquet, Argoverse 1 h5)", _SUBMIT_EXAMPLES)
+    from vectornet.submit import FORMATS as SUBMISSION_FORMATS
+
+    p.add_argument("--format", required=True, choices=SUBMISSION_FORMATS,
+                   help="argoverse2: the challenge Parquet; argoverse1: the leaderboard h5 (docs/formats.md)")
+    _add_model_args(p)
+    _add_batch_size_arg(p)
+    _add_precision_arg(p)
+    p.add_argument("--data", type=Path, required=True, metavar="CACHE",
+                   help="preprocessed cache of the test split (vectornet preprocess output)")
+    p.add_argument("--output", type=Path, required=True, metavar="FILE", help="the submission file")
+
+    p = add("export", "export a checkpoint's model as one ONNX graph (pip install 'vectornet[onnx]')",
+            _EXPORT_EXAMPLES)
+    p.add_argument("--checkpoint", type=Path, required=True, metavar="FILE",
+                   help="checkpoint (best.pt / last.pt of a run)")
+    p.add_argument("--format", default="onnx", choices=["onnx"], help="the export format")
+    p.add_argument("--output", type=Path, required=True, metavar="FILE", help="the .onnx file")
+    p.add_argument("--no-verify", action="store_true",
+                   help="skip running the file in ONNX Runtime against PyTorch on a batch of other sizes")
 
     p = add("visualize", "PNGs of predictions and attention (paper Figure 4)", _VISUALIZE_EXAMPLES)
     _add_model_args(p)
@@ -150,16 +202,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="draw the targets of this scenario id (repeatable; instead of --count)")
 
     p = add("demo", "synthetic end-to-end run: generate, train, evaluate vs constant velocity, draw", _DEMO_EXAMPLES)
-    from vectornet.demo import DEFAULT_MINUTES, DEFAULT_SCENES, DEFAULT_TEST_SCENES
+    from vectornet.demo import DEFAULT_EPOCHS, DEFAULT_SCENES, DEFAULT_TEST_SCENES, DEFAULT_THREADS
 
     p.add_argument("--output", type=Path, default=Path("demo_output"), metavar="DIR",
                    help="results.md, metrics.json, pictures and the run")
     p.add_argument("--scenes", type=int, default=DEFAULT_SCENES, metavar="N", help="training scenes")
     p.add_argument("--test-scenes", type=int, default=DEFAULT_TEST_SCENES, metavar="N", help="held-out test scenes")
-    p.add_argument("--epochs", type=int, default=None, metavar="N",
-                   help="epochs (default: as many as --minutes allows, <= 25)")
+    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS, metavar="N", help="training epochs")
     p.add_argument("--seed", type=int, default=0, help="seed of the scenes and the training")
-    p.add_argument("--minutes", type=float, default=DEFAULT_MINUTES, metavar="M", help="training time budget")
+    p.add_argument("--threads", type=int, default=DEFAULT_THREADS, metavar="N",
+                   help="torch threads; the numbers depend on it, not on the machine's load")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where the model trains")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_experiment_parser(sub)
@@ -173,8 +225,23 @@ def _store(args: argparse.Namespace) -> Any:
     if args.data is not None:
         return load_store(args.data)
     if args.synthetic > 0:
-        return synthetic_store(args.synthetic, args.seed, VectorizeConfig(targets=args.targets))
+        return synthetic_store(args.synthetic, args.seed, VectorizeConfig(targets=args.targets),
+                               args.synthetic_protocol)
     raise ConfigError("give --data CACHE_DIR or --synthetic N")
+
+
+def _checked_model(args: argparse.Namespace, device: Any, store: Any, *, needs_future: bool) -> Any:
+    """The ``--checkpoint`` model on ``device``, refused when ``store`` was made under another data protocol.
+
+    ``needs_future`` off accepts history-only data (a test split), which can be predicted but not evaluated.
+    """
+    from vectornet.export import load_runtime
+    from vectornet.train.checkpoint import check_checkpoint_data
+
+    model, state = load_runtime(args.checkpoint, args.runtime, device)
+    data = f"cache {args.data}" if args.data is not None else f"{args.synthetic} synthetic scenes"
+    check_checkpoint_data(args.checkpoint, state, store, data=data, needs_future=needs_future)
+    return model
 
 
 def _cmd_preprocess(args: argparse.Namespace) -> int:
@@ -208,7 +275,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from vectornet.train.checkpoint import load_model
     from vectornet.train.distributed import DistContext, resolve_device
     from vectornet.train.evaluate import (
         CONSTANT_VELOCITY,
@@ -225,7 +291,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     results: dict[str, dict[str, float]] = {}
     if args.checkpoint is not None:
         device = resolve_device(args.device, DistContext())
-        model, _ = load_model(args.checkpoint, device)
+        model = _checked_model(args, device, store, needs_future=True)
         acc = evaluate_model(model, store, batch_size=args.batch_size, device=device, hz=args.hz,
                              precision=args.precision)
         results["vectornet"] = headline_metrics(acc.compute())
@@ -241,29 +307,57 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_predict(args: argparse.Namespace) -> int:
-    from vectornet.train.checkpoint import load_model
+def _predictor(args: argparse.Namespace) -> Any:
+    """The :class:`~vectornet.predictor.Predictor` of ``--checkpoint`` with the run options."""
+    from vectornet.predictor import Predictor
     from vectornet.train.distributed import DistContext, resolve_device
-    from vectornet.train.evaluate import write_predictions
 
     device = resolve_device(args.device, DistContext())
-    model, _ = load_model(args.checkpoint, device)
-    rows = write_predictions(model, _store(args), args.output, batch_size=args.batch_size, device=device,
-                             precision=args.precision)
+    return Predictor.from_checkpoint(args.checkpoint, device, batch_size=args.batch_size, precision=args.precision,
+                                     runtime=args.runtime)
+
+
+def _cmd_predict(args: argparse.Namespace) -> int:
+    name = f"cache {args.data}" if args.data is not None else f"{args.synthetic} synthetic scenes"
+    rows = _predictor(args).write_parquet(_store(args), args.output, name=name)
     logger.info("wrote %d rows to %s", rows, args.output)
+    return 0
+
+
+def _cmd_submit(args: argparse.Namespace) -> int:
+    from vectornet.submit import cache_warnings, write_submission
+    from vectornet.train.data import load_store
+
+    predictor = _predictor(args)
+    store = load_store(args.data)
+    for warning in cache_warnings(args.data, args.format):
+        logger.warning("%s", warning)
+    written = write_submission(args.format, predictor.iter_forecasts(store, name=f"cache {args.data}"), args.output)
+    logger.info("wrote %s: %d scenarios, %d tracks, %d modes each", written.path, written.scenarios, written.tracks,
+                written.modes)
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from vectornet.export import PARITY_TOLERANCE_M, export_checkpoint
+
+    difference = export_checkpoint(args.checkpoint, args.output, verify=not args.no_verify)
+    if difference is not None:
+        logger.info("ONNX Runtime matches PyTorch on a check batch: largest difference %.1e (tolerance %.0e)",
+                    difference, PARITY_TOLERANCE_M)
+    logger.info("wrote %s", args.output)
     return 0
 
 
 def _cmd_visualize(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from vectornet.train.checkpoint import load_model
     from vectornet.train.distributed import DistContext, resolve_device
     from vectornet.viz.plot import plot_store_predictions
 
     device = resolve_device(args.device, DistContext())
-    model, _ = load_model(args.checkpoint, device)
     store = _store(args)
+    model = _checked_model(args, device, store, needs_future=False)
     if args.scenario:
         indices = np.flatnonzero(np.isin(np.asarray(store.scenario_ids), args.scenario))
         if indices.size == 0:
@@ -279,10 +373,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from vectornet.demo import run_demo
 
     summary = run_demo(args.output, scenes=args.scenes, test_scenes=args.test_scenes, epochs=args.epochs,
-                       seed=args.seed, minutes=args.minutes, device=args.device, progress=not args.no_progress)
+                       seed=args.seed, threads=args.threads, device=args.device, progress=not args.no_progress)
     print(summary["table"])
     if not summary["beats_constant_velocity"]:
-        logger.warning("VectorNet did not beat constant velocity here: train longer (--minutes) or on more --scenes")
+        logger.warning("VectorNet did not beat constant velocity here: train longer (--epochs) or on more --scenes")
     return 0
 
 
@@ -297,6 +391,8 @@ _COMMANDS: Final[dict[str, Callable[[argparse.Namespace], int]]] = {
     "train": _cmd_train,
     "evaluate": _cmd_evaluate,
     "predict": _cmd_predict,
+    "submit": _cmd_submit,
+    "export": _cmd_export,
     "visualize": _cmd_visualize,
     "demo": _cmd_demo,
     "experiment": _cmd_experiment,
@@ -309,7 +405,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s")
     try:
         return _COMMANDS[args.command](args)
-    except (ValueError, CheckpointError, FileNotFoundError) as exc:  # ConfigError, ScenarioError are ValueErrors
+    # ConfigError, ScenarioError are ValueErrors; MissingExtraError names the extra to install.
+    except (ValueError, CheckpointError, FileNotFoundError, MissingExtraError) as exc:
         print(f"vectornet {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 

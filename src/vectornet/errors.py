@@ -9,6 +9,7 @@ NO_TARGET: Final = "no_target"
 NON_FINITE: Final = "non_finite_coordinates"
 SHORT_HISTORY: Final = "short_history"
 EMPTY_MAP: Final = "empty_map"
+MAP_MISMATCH: Final = "map_mismatch"
 UNREADABLE: Final = "unreadable"
 INVALID: Final = "invalid"
 
@@ -41,3 +42,7 @@ class ScenarioError(ValueError):
 
 class CheckpointError(RuntimeError):
     """A checkpoint that is missing, corrupted or does not match the model it is loaded into."""
+
+
+class MissingExtraError(ImportError):
+    """An optional dependency (a ``vectornet[...]`` extra) that a requested feature needs is not installed."""

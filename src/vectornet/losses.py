@@ -2,11 +2,14 @@
 
 ``L_traj`` is the negative log-likelihood of the ground-truth future under the predicted per-step isotropic
 Gaussians, averaged over the valid future steps of the batch (``future_valid``). Beyond the paper, with ``K > 1``
-modes it is **winner-takes-all**: only the mode closest to the ground truth (smallest mean displacement over the
-valid steps, chosen without gradient) gets the NLL, and the mode logits get a cross-entropy towards that mode.
-WTA is chosen over a mixture NLL because it keeps every mode a sharp hypothesis (a mixture lets modes average
-and collapse under a small batch) and because the selected mode is what minADE/minFDE evaluate; with ``K = 1`` it
-is exactly the paper's loss (the cross-entropy of a single logit is 0).
+modes it is **winner-takes-all**: only the mode the metrics pick gets the NLL, and the mode logits get a
+cross-entropy towards that mode. The winner is the mode with the smallest final displacement, at the last valid
+future step (chosen without gradient, the lowest mode index on a tie): the mode the official Argoverse tools and
+:mod:`vectornet.metrics` score in minADE@K, minFDE@K, MR@K and brier-minFDE@K, so training sharpens and ranks the
+very mode that is evaluated. (An earlier version chose by mean displacement; it is not kept as an option: the two
+agree at ``K = 1``, and no measured result depends on it.) WTA is chosen over a mixture NLL because it keeps every
+mode a sharp hypothesis (a mixture lets modes average and collapse under a small batch). With ``K = 1`` it is
+exactly the paper's loss (the cross-entropy of a single logit is 0).
 
 ``L_node`` is the Huber loss (δ = 1) between the recovered and the original features of the masked polylines,
 averaged over their elements; it is 0 when nothing is masked.
@@ -60,6 +63,22 @@ TRAJECTORY_NLLS: Final = {"gaussian": gaussian_nll, "laplace": laplace_nll}
 _BETA_SCALE_POWER: Final = {"gaussian": 2.0, "laplace": 1.0}
 
 
+@torch.no_grad()
+def winning_mode(trajectories: torch.Tensor, future: torch.Tensor, future_valid: torch.Tensor) -> torch.Tensor:
+    """``[B]`` index of the mode with the smallest displacement at each target's last valid future step.
+
+    ``trajectories`` is ``[B, K, T, 2]``, ``future`` ``[B, T, 2]``, ``future_valid`` ``[B, T]``. Ties go to the
+    lowest index; a target without a valid step gets mode 0 (its loss terms are masked out anyway).
+    """
+    t = future_valid.shape[1]
+    steps = torch.arange(t, device=future_valid.device)
+    last = torch.where(future_valid, steps, -1).amax(1).clamp(min=0)  # [B]
+    rows = torch.arange(future.shape[0], device=future.device)
+    end = trajectories[rows, :, last] - future[rows, last].unsqueeze(1)  # [B, K, 2]
+    best: torch.Tensor = torch.linalg.vector_norm(end, dim=-1).argmin(1)
+    return best
+
+
 def trajectory_loss(
     pred: Prediction, future: torch.Tensor, future_valid: torch.Tensor, nll_beta: float = 0.0,
     nll: str = "gaussian",
@@ -76,12 +95,13 @@ def trajectory_loss(
     """
     if nll not in TRAJECTORY_NLLS:
         raise ValueError(f"unknown trajectory NLL {nll!r}; expected one of {sorted(TRAJECTORY_NLLS)}")
+    if pred.trajectories.shape[2] != future.shape[1]:
+        raise ValueError(f"the model predicts {pred.trajectories.shape[2]} future steps but the data has "
+                         f"{future.shape[1]}: model.future_steps must match the data's future")
     valid = future_valid.to(pred.trajectories.dtype)  # [B, T]
     steps = valid.sum()
-    with torch.no_grad():
-        distance = torch.linalg.vector_norm(pred.trajectories - future.unsqueeze(1), dim=-1)  # [B, K, T]
-        best = (distance * valid.unsqueeze(1)).sum(-1).argmin(1)  # same argmin as the masked mean
-    rows = torch.arange(best.shape[0], device=best.device)
+    rows = torch.arange(future.shape[0], device=future.device)
+    best = winning_mode(pred.trajectories, future, future_valid)
     log_scale = pred.log_scale[rows, best]
     per_step = TRAJECTORY_NLLS[nll](pred.trajectories[rows, best], log_scale, future)  # [B, T]
     if nll_beta:

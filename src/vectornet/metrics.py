@@ -5,14 +5,20 @@ Per sample, modes are first ranked by probability (most probable first; the give
 * K = 1 (the paper's numbers): ``ADE`` (mean displacement of the most probable mode) and ``DE@ts`` (its
   displacement at step index ``round(t * hz) - 1``), plus ``minADE@1``, ``minFDE@1`` and ``MR@1``.
 * K = 6 (when at least 6 modes are predicted): among the 6 most probable modes the one with the smallest final
-  displacement is chosen; ``minFDE@6`` is its final displacement, ``minADE@6`` **its** ADE (not the smallest ADE of
-  any mode), and ``MR@6`` says whether ``minFDE@6 > miss_threshold_m``.
+  displacement is chosen (the most probable one on a tie); ``minFDE@6`` is its final displacement, ``minADE@6``
+  **its** ADE (not the smallest ADE of any mode), and ``MR@6`` says whether ``minFDE@6 > miss_threshold_m``.
+  With probabilities, ``brier-minFDE@6`` (Argoverse 2's ranking metric) is ``minFDE@6 + (1 - p)²``, ``p`` the
+  probability of that same mode, the 6 probabilities normalised to sum to 1 first: what a K = 6 submission holds
+  (``ChallengeSubmission`` refuses probabilities that do not sum to 1), and the devkit's ``normalize=True``; a
+  K = 6 softmax already sums to 1, so it equals ``normalize=False`` too. The training loss's winner-takes-all mode
+  (:func:`vectornet.losses.winning_mode`) is chosen by the same final displacement.
 
 With a fully valid ground truth these equal ``av2.datasets.motion_forecasting.eval.metrics`` (``compute_ade``,
-``compute_fde``, ``compute_is_missed_prediction``; cross-checked in ``tests/test_metrics.py``). Invalid ground-truth
-steps are excluded: ADE averages the valid steps, the final displacement is taken at the last valid step, a
-``DE@ts`` whose step is invalid (or beyond the horizon) is NaN for that sample and skipped in the mean, and a
-sample without any valid step is skipped by every metric (it still counts in ``samples``).
+``compute_fde``, ``compute_is_missed_prediction``, ``compute_brier_fde``; cross-checked in
+``tests/test_metrics.py``). Invalid ground-truth steps are excluded: ADE averages the valid steps, the final
+displacement is taken at the last valid step, a ``DE@ts`` whose step is invalid (or beyond the horizon) is NaN for
+that sample and skipped in the mean, and a sample without any valid step is skipped by every metric (it still
+counts in ``samples``).
 """
 
 from __future__ import annotations
@@ -29,6 +35,8 @@ ArrayLike = torch.Tensor | npt.NDArray[np.generic]
 
 DE_SECONDS: Final = (1.0, 2.0, 3.0)
 TOP_K: Final = (1, 6)
+# Only at K = 6: brier-minFDE@1 would be minFDE@1 + (1 - 1)² after normalisation, a copy of minFDE@1.
+BRIER_TOP_K: Final = (6,)
 
 
 def _float64(x: ArrayLike) -> F64:
@@ -84,12 +92,16 @@ class MetricAccumulator:
             raise ValueError(f"gt {truth.shape} / valid {mask.shape} do not match trajectories {traj.shape}")
         if len(scenario_ids) != n or len(track_ids) != n:
             raise ValueError(f"{n} samples but {len(scenario_ids)} scenario ids and {len(track_ids)} track ids")
+        probs: F64 | None = None
         if mode_probs is not None:
             probs = _float64(mode_probs)
             if probs.shape != (n, k):
                 raise ValueError(f"mode_probs must be [{n}, {k}], got {probs.shape}")
+            if not (np.isfinite(probs).all() and (probs >= 0.0).all()):
+                raise ValueError("mode_probs must be finite and non-negative")
             order = np.argsort(-probs, axis=1, kind="stable")
             traj = np.take_along_axis(traj, order[:, :, None, None], axis=1)
+            probs = np.take_along_axis(probs, order, axis=1)
 
         distance = np.linalg.norm(traj - truth[:, None], axis=-1)  # [N, K, T]
         count = mask.sum(1)
@@ -114,6 +126,11 @@ class MetricAccumulator:
             columns[f"minADE@{top}"] = ade[np.arange(n), best]
             columns[f"minFDE@{top}"] = min_fde
             columns[f"MR@{top}"] = np.where(usable, (min_fde > self.miss_threshold_m).astype(np.float64), np.nan)
+            if probs is not None and top in BRIER_TOP_K:
+                total = probs[:, :top].sum(1)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    p_best = probs[np.arange(n), best] / total
+                columns[f"brier-minFDE@{top}"] = np.where(usable & (total > 0), min_fde + (1.0 - p_best) ** 2, np.nan)
         for i in range(n):
             row: dict[str, str | float] = {"scenario_id": str(scenario_ids[i]), "track_id": str(track_ids[i])}
             row.update({name: float(values[i]) for name, values in columns.items()})
@@ -139,4 +156,6 @@ class MetricAccumulator:
         names = ["ADE", *(f"DE@{s:g}s" for s in DE_SECONDS)]
         for top in TOP_K:
             names += [f"minADE@{top}", f"minFDE@{top}", f"MR@{top}"]
+            if top in BRIER_TOP_K:
+                names.append(f"brier-minFDE@{top}")
         return names

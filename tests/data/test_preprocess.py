@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -272,3 +273,48 @@ def test_cli_options_build_the_config(tmp_path: Path) -> None:
         parser.parse_args(["--format", "tables", "--input", "x", "--output", "y", "--shard", "2/2"])
     with pytest.raises(SystemExit):
         parser.parse_args(["--format", "tables", "--input", "x", "--output", "y", "--targets", "everything"])
+
+
+@pytest.fixture(scope="module")
+def foreign_kinds(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Seven scenes whose lane is of a kind we do not know in five (bike_lane in four), null in one."""
+    out = tmp_path_factory.mktemp("foreign")
+    write_tables([_scene(f"f{k}") for k in range(7)], out)
+    table = pq.read_table(out / "map.parquet")
+    names: dict[str, str | None] = {"f0": "bike_lane", "f1": "bike_lane", "f3": "bike_lane", "f5": "bike_lane",
+                                    "f4": "parking", "f6": None}
+    kinds = [names.get(sid, kind) for sid, kind in zip(table.column("scenario_id").to_pylist(),
+                                                       table.column("kind").to_pylist(), strict=True)]
+    pq.write_table(table.set_column(table.schema.get_field_index("kind"), "kind", pa.array(kinds, pa.string())),
+                   out / "map.parquet")
+    return out
+
+
+def test_unknown_map_kinds_keep_their_scenarios_counted_and_warned_once(
+    foreign_kinds: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with caplog.at_level("WARNING", logger="vectornet.data.preprocess"):
+        m = _run(foreign_kinds, tmp_path)  # three chunks: each counts, the run warns
+    assert m["samples"] == 7 and m["skipped"] == {}
+    assert m["unknown_map_kinds"] == {"<null>": 1, "bike_lane": 4, "parking": 1}
+    messages = [r.getMessage() for r in caplog.records]
+    assert len(messages) == 3 and all(str(foreign_kinds) in t and "read as lane_boundary" in t for t in messages)
+    assert any("'bike_lane'" in t and "4 polyline(s)" in t for t in messages)
+    parts = [json.loads(p.read_text()) for p in sorted(tmp_path.glob("part-*.json"))]
+    assert parts[0]["unknown_map_kinds"] == {"bike_lane": 2}
+
+
+def test_unknown_map_kinds_dropped_or_invalid_on_request(foreign_kinds: Path, tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    pp.add_preprocess_arguments(parser)
+    argv = ["--format", "tables", "--input", str(foreign_kinds), "--no-progress"]
+    drop = parser.parse_args([*argv, "--output", str(tmp_path / "drop"), "--source-option", "unknown_map_kind=drop"])
+    assert pp.run_preprocess_from_args(drop) == 0
+    m = json.loads((tmp_path / "drop" / "manifest.json").read_text())
+    # The only polyline of six scenes is dropped: their maps are empty, which vectorization refuses.
+    assert m["samples"] == 1 and m["skipped"] == {"empty_map": 6} and m["unknown_map_kinds"]["bike_lane"] == 4
+    m = _run(foreign_kinds, tmp_path / "invalid", source_options={"unknown_map_kind": "invalid"})
+    assert m["samples"] == 1 and m["skipped"] == {"invalid": 6}
+    with pytest.raises(ValueError, match=r"unknown_map_kind='bike_lane'"):
+        _run(foreign_kinds, tmp_path / "bad", source_options={"unknown_map_kind": "bike_lane"})
+    assert not (tmp_path / "bad").exists()

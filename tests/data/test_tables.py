@@ -7,6 +7,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from vectornet.data.readers import open_source
 from vectornet.data.scenario import MapPolylines, ObjectType, PolylineKind, Scenario, TrackRole, Tracks, TurnDirection
 from vectornet.data.tables import TableSource, write_tables
 from vectornet.errors import INVALID, UNREADABLE, ScenarioError
@@ -84,16 +85,77 @@ def test_write_rejects_mixed_splits(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
-def test_missing_key_and_bad_kind(tmp_path: Path) -> None:
+def _set_kinds(folder: Path, kinds: dict[tuple[str, int], str | None]) -> None:
+    """Rewrite the ``kind`` of the (scenario, polyline) rows named in ``kinds`` in ``folder/map.parquet``."""
+    table = pq.read_table(folder / "map.parquet")
+    rows = zip(table.column("scenario_id").to_pylist(), table.column("polyline_id").to_pylist(), strict=True)
+    values = [kinds.get(row, kind) for row, kind in zip(rows, table.column("kind").to_pylist(), strict=True)]
+    index = table.schema.get_field_index("kind")
+    pq.write_table(table.set_column(index, "kind", pa.array(values, pa.string())), folder / "map.parquet")
+
+
+@pytest.fixture
+def unknown_kinds(tmp_path: Path) -> Path:
+    """Scenario a: boundary 3 is a ``bike_lane``; b: crosswalk 99 has a null kind; c: all documented kinds."""
+    write_tables([make_scenario(sid) for sid in "abc"], tmp_path)
+    _set_kinds(tmp_path, {("a", 3): "bike_lane", ("b", 99): None, ("c", 10): " Lane_Centerline "})
+    return tmp_path
+
+
+def test_unknown_and_null_kinds_fall_back_to_lane_boundary(unknown_kinds: Path) -> None:
+    src = TableSource(unknown_kinds)
+    a, b, c = list(src.load(["a", "b", "c"]))
+    assert isinstance(a, Scenario) and isinstance(b, Scenario) and isinstance(c, Scenario)
+    ref = make_scenario("x").map
+    boundary, crosswalk = PolylineKind.LANE_BOUNDARY, PolylineKind.CROSSWALK
+    assert a.map.kind.tolist() == [PolylineKind.LANE_CENTERLINE, boundary, crosswalk]
+    assert b.map.kind.tolist() == [PolylineKind.LANE_CENTERLINE, boundary, boundary]
+    assert c.map.kind.tolist() == ref.kind.tolist()  # case and spaces of a documented kind do not matter
+    np.testing.assert_array_equal(b.map.xy, ref.xy)
+    assert src.unknown_map_kinds() == {"bike_lane": 1, "<null>": 1}
+    list(src.load(["a"]))
+    assert src.unknown_map_kinds() == {"bike_lane": 2, "<null>": 1}  # counted per polyline loaded
+
+
+def test_unknown_kinds_read_as_another_documented_kind(unknown_kinds: Path) -> None:
+    (a,) = list(open_source("tables", unknown_kinds, unknown_map_kind="road_edge").load(["a"]))
+    assert isinstance(a, Scenario) and a.map.kind[1] == PolylineKind.ROAD_EDGE
+
+
+def test_unknown_kinds_dropped(unknown_kinds: Path) -> None:
+    src = TableSource(unknown_kinds, unknown_map_kind="drop")
+    a, b = list(src.load(["a", "b"]))
+    assert isinstance(a, Scenario) and isinstance(b, Scenario)
+    ref = make_scenario("x").map
+    assert a.map.ids.tolist() == [10, 99] and b.map.ids.tolist() == [10, 3]
+    np.testing.assert_array_equal(a.map.offsets, [0, 4, 8])
+    np.testing.assert_array_equal(a.map.xy, np.concatenate([ref.xy[:4], ref.xy[6:]]))
+    np.testing.assert_array_equal(b.map.xy, ref.xy[:6])
+    assert a.map.mark_type == ("", "") and b.map.mark_type == ("", "SOLID_WHITE")
+    assert a.map.kind.tolist() == [PolylineKind.LANE_CENTERLINE, PolylineKind.CROSSWALK]
+    np.testing.assert_array_equal(a.map.speed_limit, [np.float32(13.4), np.nan])
+    a.validate()
+    assert src.unknown_map_kinds() == {"bike_lane": 1, "<null>": 1}
+
+
+def test_unknown_kinds_can_invalidate_their_scenario(unknown_kinds: Path) -> None:
+    a, b, c = list(TableSource(unknown_kinds, unknown_map_kind="invalid").load(["a", "b", "c"]))
+    assert isinstance(a, ScenarioError) and a.reason == INVALID and "bike_lane" in str(a) and "map.parquet" in str(a)
+    assert isinstance(b, ScenarioError) and "<null>" in str(b)
+    assert isinstance(c, Scenario)
+
+
+@pytest.mark.parametrize("value", ["spaceship", "", 3])
+def test_a_bad_unknown_map_kind_option_names_the_folder_and_value(tmp_path: Path, value: object) -> None:
+    with pytest.raises(ValueError, match=r"unknown_map_kind=.*expected a map kind \(lane_centerline") as e:
+        open_source("tables", tmp_path, unknown_map_kind=value)
+    assert str(tmp_path) in str(e.value) and repr(value) in str(e.value)
+
+
+def test_missing_key(tmp_path: Path) -> None:
     write_tables([make_scenario("a")], tmp_path)
-    table = pq.read_table(tmp_path / "map.parquet")
-    kinds = table.column("kind").to_pylist()
-    kinds[0] = "spaceship"
-    pq.write_table(
-        table.set_column(table.schema.get_field_index("kind"), "kind", pa.array(kinds)), tmp_path / "map.parquet"
-    )
     a, missing = list(TableSource(tmp_path).load(["a", "nope"]))
-    assert isinstance(a, ScenarioError) and a.reason == INVALID and "map.parquet" in str(a) and "kind" in str(a)
+    assert isinstance(a, Scenario)
     assert isinstance(missing, ScenarioError) and missing.reason == INVALID and "nope" in str(missing)
 
 

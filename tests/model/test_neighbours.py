@@ -20,7 +20,7 @@ from vectornet.model.neighbours import (
     nearest_features,
     nearest_polylines,
     other_agents,
-    polyline_distances,
+    polyline_squared_distances,
 )
 from vectornet.vectorize.features import NUM_FEATURES, NUM_OBJECT_TYPES, X_START, Y_END
 
@@ -54,9 +54,9 @@ def _batch() -> Batch:
 
 
 def test_distances_are_to_the_closest_point_of_any_segment() -> None:
-    distances = polyline_distances(_batch())
-    expected = torch.tensor([0.0, 5.0, math.sqrt(2.0), 9.0, 0.0, 4.0, 1.0])
-    torch.testing.assert_close(distances, expected)
+    squared = polyline_squared_distances(_batch())
+    expected = torch.tensor([0.0, 5.0, math.sqrt(2.0), 9.0, 0.0, 4.0, 1.0]) ** 2
+    torch.testing.assert_close(squared, expected)
 
 
 def _layout(batch: Batch) -> SceneLayout:
@@ -64,7 +64,8 @@ def _layout(batch: Batch) -> SceneLayout:
 
 
 def _nearest(batch: Batch, k: int, candidates: Callable[[Batch], torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    return nearest_polylines(polyline_distances(batch), batch.polyline_offsets, _layout(batch), k, candidates(batch))
+    return nearest_polylines(polyline_squared_distances(batch), batch.polyline_offsets, _layout(batch), k,
+                             candidates(batch))
 
 
 @settings(max_examples=40, deadline=None)
@@ -79,7 +80,8 @@ def test_selection_is_invariant_to_rotating_the_scene_about_the_target(angle: fl
     for column in (X_START, X_START + 2):
         vectors[:, column : column + 2] = vectors[:, column : column + 2] @ rotation.T
     rotated = dataclasses.replace(batch, vectors=vectors)
-    torch.testing.assert_close(polyline_distances(rotated), polyline_distances(batch), atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(polyline_squared_distances(rotated), polyline_squared_distances(batch), atol=1e-3,
+                               rtol=1e-5)
     for candidates in (map_polylines, other_agents):
         a, _ = _nearest(batch, 2, candidates)
         b, _ = _nearest(rotated, 2, candidates)
@@ -113,7 +115,7 @@ def test_more_slots_than_polylines_pad_to_k() -> None:
 def test_features_carry_the_polyline_its_distance_and_a_flag() -> None:
     batch = _batch()
     polylines = torch.arange(batch.num_polylines, dtype=torch.float32).unsqueeze(1).repeat(1, 3) + 1.0
-    out = nearest_features(polylines, polyline_distances(batch), batch.polyline_offsets, _layout(batch), 2,
+    out = nearest_features(polylines, polyline_squared_distances(batch), batch.polyline_offsets, _layout(batch), 2,
                            map_polylines(batch))
     out = out.view(2, 2, 3 + EXTRA_PER_NEIGHBOUR)
     torch.testing.assert_close(out[0, 0], torch.tensor([3.0, 3.0, 3.0, math.sqrt(2.0) / DISTANCE_SCALE_M, 1.0]))
@@ -123,7 +125,8 @@ def test_features_carry_the_polyline_its_distance_and_a_flag() -> None:
 
 def test_skips_widen_the_decoder_and_read_the_nearest_polylines() -> None:
     batch = _batch()
-    config = ModelConfig(hidden=16, global_width=16, decoder_hidden=16, lane_skip=2, agent_skip=1, cv_residual=False)
+    config = ModelConfig(hidden=16, global_width=16, decoder_hidden=16, lane_skip=2, agent_skip=1, cv_residual=False,
+                         node_completion=True)
     torch.manual_seed(0)
     model = VectorNet(config).eval()
     assert model.decoder.mlp[0].in_features == 32 + 3 * (16 + EXTRA_PER_NEIGHBOUR)
@@ -150,3 +153,32 @@ def test_skips_are_off_in_the_paper_model_and_validated(name: str) -> None:
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match=name):
             ModelConfig(**{name: bad})
+
+
+def _equidistant_scene(name: str) -> Sample:
+    """A target and 12 map points, all exactly 5 m from it."""
+    points = [(5, 0), (0, 5), (-5, 0), (0, -5), (3, 4), (4, 3), (-3, 4), (-4, 3), (3, -4), (4, -3), (-3, -4), (-4, -3)]
+    return _scene([[(-2.0, 0.0, 0.0, 0.0)], *[[(x, y, x, y)] for x, y in points]], [0] + [MAP] * len(points), name)
+
+
+def _wide_scene(polylines: int) -> Sample:
+    return _scene([[(-2.0, 0.0, 0.0, 0.0)], *[[(40.0 + i, 1.0, 41.0 + i, 1.0)] for i in range(polylines)]],
+                  [0] + [MAP] * polylines, "wide")
+
+
+@pytest.mark.parametrize("width", [0, 20, 200, 1000])
+def test_equidistant_polylines_are_taken_in_polyline_order_in_any_batch(width: int) -> None:
+    """topk ordered these differently with the batch's widest scene (e.g. [9, 7, 8, 6, 10, 11] alone)."""
+    scenes = [_equidistant_scene("ties")] + ([_wide_scene(width)] if width else [])
+    index, distance = _nearest(collate(scenes), 6, map_polylines)
+    assert index[0].tolist() == [1, 2, 3, 4, 5, 6]
+    torch.testing.assert_close(distance[0], torch.full((6,), 5.0))
+
+
+def test_a_skip_model_forecasts_a_scene_the_same_in_any_batch() -> None:
+    torch.manual_seed(0)
+    model = VectorNet(ModelConfig(hidden=16, global_width=16, decoder_hidden=16, lane_skip=6)).eval()
+    with torch.no_grad():
+        alone = model(collate([_equidistant_scene("ties")])).trajectories
+        batched = model(collate([_equidistant_scene("ties"), _wide_scene(300)])).trajectories
+    torch.testing.assert_close(batched[0], alone[0], rtol=0.0, atol=1e-6)

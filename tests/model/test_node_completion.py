@@ -48,7 +48,7 @@ def test_rejects_bad_ratio(make_batch: Callable[..., Batch]) -> None:
 def test_masked_feature_is_hidden_but_identifier_kept(make_batch: Callable[..., Batch]) -> None:
     torch.manual_seed(0)
     batch = make_batch(3, polylines=(6, 6))
-    model = VectorNet(ModelConfig(hidden=16, global_width=16, future_steps=30))
+    model = VectorNet(ModelConfig(hidden=16, global_width=16, future_steps=30, node_completion=True))
     mask = torch.zeros(batch.num_polylines, dtype=torch.bool)
     mask[[2, 9]] = True
     pred = model(batch, mask)
@@ -73,7 +73,7 @@ def test_node_target_is_not_detached(make_batch: Callable[..., Batch]) -> None:
     """Our documented choice: L_node trains the subgraph through the target features too."""
     torch.manual_seed(0)
     batch = make_batch(4, polylines=(8, 8))
-    model = VectorNet(ModelConfig(hidden=16, global_width=16))
+    model = VectorNet(ModelConfig(hidden=16, global_width=16, node_completion=True))
     pred = model(batch, mask_of(batch, 0.5, 0))
     assert pred.node_target is not None and pred.node_pred is not None and pred.node_target.requires_grad
     # Gradient through the target side alone reaches the subgraph.
@@ -86,7 +86,7 @@ def test_node_target_is_not_detached(make_batch: Callable[..., Batch]) -> None:
 
 def test_mask_validation(make_batch: Callable[..., Batch]) -> None:
     batch = make_batch(5)
-    model = VectorNet(ModelConfig(hidden=16, global_width=16))
+    model = VectorNet(ModelConfig(hidden=16, global_width=16, node_completion=True))
     bad = torch.zeros(batch.num_polylines, dtype=torch.bool)
     bad[batch.target_polyline[1]] = True
     with pytest.raises(ValueError, match="target"):

@@ -12,7 +12,7 @@ from vectornet.data.sample import Batch, collate
 from vectornet.losses import vectornet_loss
 from vectornet.model import ModelConfig, VectorNet
 
-SMALL = ModelConfig(hidden=16, global_width=16, decoder_hidden=16)
+SMALL = ModelConfig(hidden=16, global_width=16, decoder_hidden=16, node_completion=True)
 
 
 def ade(pred_positions: torch.Tensor, batch: Batch) -> float:
@@ -68,7 +68,7 @@ def test_paper_scene_has_the_paper_counts() -> None:
 def test_gradients_reach_every_parameter() -> None:
     torch.manual_seed(0)
     batch = collate([paper_average_sample(seed) for seed in range(2)])
-    model = VectorNet(ModelConfig(hidden=16, global_width=16, modes=6))
+    model = VectorNet(ModelConfig(hidden=16, global_width=16, modes=6, node_completion=True))
     pred = model(batch, model.sample_node_mask(batch, torch.Generator().manual_seed(0)))
     vectornet_loss(pred, batch).total.backward()
     for name, parameter in model.named_parameters():
@@ -117,10 +117,17 @@ def test_tiny_model_overfits_a_handful_of_scenes() -> None:
 @pytest.mark.usefixtures("single_thread")
 def test_six_modes_train() -> None:
     torch.manual_seed(0)
-    model = VectorNet(ModelConfig(hidden=16, global_width=16, decoder_hidden=32, modes=6))
+    model = VectorNet(ModelConfig(hidden=16, global_width=16, decoder_hidden=32, modes=6, node_completion=True))
     losses, ades = train(model, small_scenes(4), steps=300, lr=1e-2)
     assert min(ades[-30:]) < ades[0] / 5
     assert min(losses[-30:]) < losses[0] / 20
+
+
+def test_retired_node_loss_weight_is_gone_but_read() -> None:
+    with pytest.raises(TypeError, match="node_loss_weight"):
+        ModelConfig(node_loss_weight=1.0)  # type: ignore[call-arg]
+    assert ModelConfig.from_dict({"hidden": 32, "node_loss_weight": 2.0}) == ModelConfig(hidden=32)
+    assert "node_loss_weight" not in ModelConfig().to_dict()
 
 
 def test_config_round_trip_and_validation() -> None:

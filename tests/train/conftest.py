@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
 import pytest
-import torch
 
 from vectornet.train.config import DataConfig, RunConfig, TrainConfig
 from vectornet.train.data import synthetic_store
@@ -24,6 +23,13 @@ def tiny_stores() -> tuple[Any, Any]:
     return synthetic_store(6, 0, config), synthetic_store(2, 1, config)
 
 
+@pytest.fixture(scope="session")
+def av2_stores() -> tuple[Any, Any]:
+    """Training and validation targets of synthetic scenes in the Argoverse 2 protocol (50 + 60 steps, 10 Hz)."""
+    config = TINY_VECTORIZE
+    return synthetic_store(2, 0, config, "argoverse2"), synthetic_store(1, 1, config, "argoverse2")
+
+
 def tiny_config(model: dict[str, Any] | None = None, **train: Any) -> RunConfig:
     """A fast CPU run of the small model; keyword arguments override TrainConfig fields."""
     base = TrainConfig(epochs=2, batch_size=16, eval_batch_size=64, device="cpu", tensorboard=False,
@@ -37,9 +43,5 @@ def make_config() -> Callable[..., RunConfig]:
 
 
 @pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    """Tiny models run fastest on one thread, and a shared CI machine does not oversubscribe."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+def _one_thread(one_thread: None) -> None:
+    """Every training test runs on one torch thread (tests/conftest.py)."""

@@ -30,7 +30,8 @@ def test_default_yaml_lists_every_field() -> None:
     d = default_config_dict()
     assert set(d["data"]) == {f.name for f in fields(DataConfig)}
     assert set(d["train"]) == {f.name for f in fields(TrainConfig)}
-    assert set(d["model"]) == {f.name for f in fields(ModelConfig)} - {"in_features", "hz"}
+    # The feature width, the rate and the horizon come from the data, never from the defaults.
+    assert set(d["model"]) == {f.name for f in fields(ModelConfig)} - {"in_features", "hz", "future_steps"}
 
 
 def test_model_hz_is_the_data_hz() -> None:
@@ -38,6 +39,27 @@ def test_model_hz_is_the_data_hz() -> None:
     assert load_config(None, ["data.hz=2", "model.hz=2"]).model_config().hz == 2.0
     with pytest.raises(ConfigError, match=r"data\.hz"):
         load_config(None, ["data.hz=2", "model.hz=10"]).model_config()
+
+
+def test_rate_and_horizon_come_from_the_data() -> None:
+    cfg = load_config()
+    assert cfg.data.hz is None and "future_steps" not in cfg.model
+    resolved = cfg.for_data(hz=10.0, future_steps=60, origin="cache c")
+    assert (resolved.model_config().future_steps, resolved.model_config().hz) == (60, 10.0)
+    assert resolved.data.hz == 10.0 and resolved.train == cfg.train
+    # Values set by hand are checks: agreeing ones pass, contradicting ones name both numbers and the data.
+    agreeing = load_config(None, ["model.future_steps=60", "data.hz=10"])
+    assert agreeing.for_data(hz=10.0, future_steps=60, origin="cache c") == resolved
+    with pytest.raises(ConfigError, match=r"model\.future_steps=30 contradicts the 60 future steps of cache c"):
+        load_config(None, ["model.future_steps=30"]).for_data(hz=10.0, future_steps=60, origin="cache c")
+    with pytest.raises(ConfigError, match=r"data\.hz=2\.0 contradicts the 10 Hz of cache c"):
+        load_config(None, ["data.hz=2"]).for_data(hz=10.0, future_steps=60, origin="cache c")
+
+
+def test_synthetic_protocol_is_checked() -> None:
+    assert load_config(None, ["data.synthetic_protocol=argoverse2"]).data.synthetic_protocol == "argoverse2"
+    with pytest.raises(ConfigError, match="synthetic_protocol"):
+        load_config(None, ["data.synthetic_protocol=argoverse3"])
 
 
 def test_file_then_set_overrides(tmp_path: Path) -> None:
@@ -84,6 +106,21 @@ def test_unknown_key_in_file_names_file_and_key(tmp_path: Path) -> None:
         load_config(path)
 
 
+def test_a_run_config_with_the_retired_node_loss_weight_loads_with_a_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # runs/*/config.yaml written before model.node_loss_weight was removed; `train --resume` reads them.
+    path = tmp_path / "config.yaml"
+    path.write_text("model:\n  hidden: 24\n  node_loss_weight: 1.0\n")
+    with caplog.at_level("WARNING", logger="vectornet.train.config"):
+        cfg = load_config(path, ["train.seed=3"])
+    assert cfg.model == {**default_config_dict()["model"], "hidden": 24} and cfg.train.seed == 3
+    assert cfg.model_config() == ModelConfig(hidden=24)
+    assert [r.getMessage() for r in caplog.records] == [
+        f"{path}: model.node_loss_weight is retired and ignored (it never changed the model)"]
+    assert "node_loss_weight" not in default_config_dict()["model"]
+
+
 def test_missing_file_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "nope.yaml")
@@ -116,3 +153,18 @@ def test_the_argoverse1_recipe_changes_only_the_loss_and_node_completion() -> No
     assert recipe.model_config() == replace(ModelConfig(), node_completion=False)
     assert recipe.train == replace(load_config().train, traj_nll="laplace")
     assert recipe.data == load_config().data
+
+
+def test_the_k6_recipes_are_the_argoverse1_recipe_with_six_modes() -> None:
+    configs = Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs"
+    av1 = load_config(configs / "argoverse1.yaml")
+    av1_k6 = load_config(configs / "argoverse1-k6.yaml")
+    assert av1_k6.model_config() == replace(av1.model_config(), modes=6)
+    assert (av1_k6.train, av1_k6.data) == (av1.train, av1.data)
+    av2 = load_config(configs / "argoverse2.yaml")
+    assert av2.model_config() == replace(av1.model_config(), modes=6)
+    assert av2.train == av1.train
+    assert av2.data == replace(av1.data, targets="focal_and_scored", synthetic_protocol="argoverse2")
+    # The horizon and rate are the training data's: 6 s at 10 Hz for an Argoverse 2 cache.
+    fitted = av2.for_data(hz=10.0, future_steps=60, origin="an Argoverse 2 cache").model_config()
+    assert (fitted.future_steps, fitted.hz, fitted.modes) == (60, 10.0, 6)

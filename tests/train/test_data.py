@@ -101,3 +101,27 @@ def test_build_stores_orders_by_the_caches_sizes_and_weights(tmp_path: Path) -> 
     assert order == EpochOrder(tuple(sizes), (1.0, 0.0))
     assert sorted(order(seed=0, epoch=0).tolist()) == list(range(sizes[0]))
     assert len(train) == sum(sizes)
+
+
+def test_synthetic_stores_in_the_argoverse2_protocol() -> None:
+    train, val, _ = build_stores(DataConfig(synthetic_train=1, synthetic_val=1, synthetic_protocol="argoverse2"))
+    for store in (train, val):
+        assert (store.history_steps, store.future_steps) == (50, 60)
+        assert (store.protocol.hz, store.protocol.future_steps) == (10.0, 60)
+
+
+def test_training_caches_of_different_protocols_are_refused(tmp_path: Path) -> None:
+    from vectornet.data.protocol import ProtocolError
+    from vectornet.train.data import load_store, synthetic_store
+    from vectornet.vectorize.config import VectorizeConfig
+
+    small = VectorizeConfig(targets="focal", map_radius_m=15.0, agent_radius_m=15.0)
+    for name, protocol in (("av1", "argoverse1"), ("av2", "argoverse2")):
+        synthetic_store(1, 0, small, protocol).save(tmp_path / name / "part-00000.npz")
+    synthetic_store(1, 1, small).save(tmp_path / "av1-more" / "part-00000.npz")
+    assert len(load_store([str(tmp_path / "av1"), str(tmp_path / "av1-more")])) == 2
+    with pytest.raises(ProtocolError) as info:
+        load_store([str(tmp_path / "av1"), str(tmp_path / "av2")])
+    message = str(info.value)
+    assert "\n" not in message and f"cache {tmp_path / 'av2'} cannot train beside cache {tmp_path / 'av1'}" in message
+    assert "history_steps: 20 vs 50; future_steps: 30 vs 60" in message

@@ -13,6 +13,7 @@ import torch
 
 from vectornet.cli import main
 from vectornet.model.vectornet import ModelConfig, VectorNet
+from vectornet.predictor import Predictor
 from vectornet.train.checkpoint import save_checkpoint
 from vectornet.train.config import RunConfig
 from vectornet.train.evaluate import (
@@ -20,13 +21,12 @@ from vectornet.train.evaluate import (
     evaluate_model,
     format_table,
     headline_metrics,
-    write_predictions,
 )
 from vectornet.train.trainer import LAST, train
 
 Stores = tuple[Any, Any]
-K1_KEYS = {"ADE", "DE@1s", "DE@2s", "DE@3s", "samples"}
-K6_KEYS = K1_KEYS | {"minADE@6", "minFDE@6", "MR@6"}
+K1_KEYS = {"ADE", "DE@1s", "DE@2s", "DE@3s", "minFDE@1", "samples"}
+K6_KEYS = K1_KEYS | {"minADE@6", "minFDE@6", "MR@6", "brier-minFDE@6"}
 
 
 def _model(modes: int = 1) -> VectorNet:
@@ -103,7 +103,7 @@ def test_predictions_are_in_the_map_frame(tmp_path: Path, tiny_stores: Stores) -
     store = tiny_stores[1]
     model = _model(modes=2).eval()
     path = tmp_path / "pred.parquet"
-    rows = write_predictions(model, store, path, batch_size=4)
+    rows = Predictor(model, protocol=store.protocol, batch_size=4).write_parquet(store, path)
     table = pq.read_table(path).to_pandas()
     t = model.config.future_steps
     assert rows == len(table) == len(store) * 2 * t

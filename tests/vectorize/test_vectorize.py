@@ -235,7 +235,7 @@ def test_all_targets_motion_and_windows() -> None:
         vectorize_scenario(scene, dataclasses.replace(cfg, current_step=80))
     assert e.value.reason == NO_TARGET
     partial = dataclasses.replace(cfg, current_step=80, targets="focal_and_scored")
-    with pytest.raises(ScenarioError, match="no focal track"):
+    with pytest.raises(ScenarioError, match="no focal or scored track"):
         vectorize_scenario(scene, partial)
 
 

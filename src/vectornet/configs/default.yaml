@@ -7,8 +7,9 @@ data:
   synthetic_train: 0     # with train: null, generate this many synthetic scenes in memory
   synthetic_val: 0
   synthetic_seed: 0
+  synthetic_protocol: argoverse1  # synthetic time split: argoverse1 (2 s + 3 s) or argoverse2 (5 s + 6 s), 10 Hz
   targets: all           # in-memory vectorization: every moving vehicle is a target
-  hz: 10.0               # sampling rate: the DE@ts metrics and the model's constant-velocity prior
+  hz: null               # sampling rate (DE@ts metrics, constant-velocity prior); null: the training data's
   include_map: true      # in-memory vectorization keeps the map (a cache decides at preprocess: --no-map)
   include_agents: true   # in-memory vectorization keeps the other agents (--no-agents)
 model:
@@ -18,12 +19,11 @@ model:
   global_width: 64
   heads: 1
   scaled_attention: false
-  future_steps: 30
+  # future_steps (the horizon) comes from the training data; setting it is a check that fails if they differ
   modes: 1
   decoder_hidden: 64
-  node_completion: true
+  node_completion: false  # the paper's auxiliary task (§3.4); off: it measured worse on Argoverse 1 (docs/experiments.md)
   mask_ratio: 0.15
-  node_loss_weight: 1.0
   target_skip: true      # beyond the paper: the decoder also reads the target's own polyline feature
   cv_residual: true      # beyond the paper: predict a correction to constant velocity
   history_skip: false    # beyond the paper: the decoder also reads the target's last 10 step velocities
@@ -41,7 +41,7 @@ train:
   weight_decay: 0.0
   grad_clip: null
   alpha: 1.0
-  traj_nll: gaussian    # the paper's; laplace: beyond the paper, its mean is the spatial median
+  traj_nll: laplace     # beyond the paper: its mean is the spatial median (measured better); gaussian: the paper's
   nll_beta: 0.0         # 0: the plain NLL (the paper's); in (0, 1]: beta-NLL, each step weighted by its scale
   mirror_prob: 0.0      # beyond the paper: mirror a training scene left-right with this probability
   ema_decay: 0.0        # beyond the paper: evaluate a moving average of the weights (e.g. 0.999); 0: off

@@ -1,8 +1,12 @@
-# The paper's exact model: vectornet train --config src/vectornet/configs/paper.yaml ...
+# The paper's exact model and loss: vectornet train --config src/vectornet/configs/paper.yaml ...
+# (node completion with alpha = 1, the Gaussian NLL, the decoder reading only the global graph's output)
 model:
+  node_completion: true
   target_skip: false
   cv_residual: false
   history_skip: false
   attention_logit_scale: null
   lane_skip: 0
   agent_skip: 0
+train:
+  traj_nll: gaussian

@@ -20,10 +20,15 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from vectornet.data.scenario import MapPolylines, ObjectType, PolylineKind, Scenario, TrackRole, Tracks
-from vectornet.errors import INVALID, UNREADABLE, ScenarioError
+from vectornet.errors import INVALID, MAP_MISMATCH, NO_TARGET, UNREADABLE, ScenarioError
 
 HZ: Final = 10.0
 HISTORY_STEPS: Final = 50
+FUTURE_STEPS: Final = 60
+# The published files hold the full 11 s (train, val) or the 5 s history alone (test).
+SCENARIO_STEPS: Final = (HISTORY_STEPS + FUTURE_STEPS, HISTORY_STEPS)
+# A scenario's map is a crop around its drives: a focal track this far from every lane is on another map.
+MAP_MATCH_RADIUS_M: Final = 50.0
 SOURCE: Final = "argoverse2"
 # The devkit's NUM_CENTERLINE_INTERP_PTS.
 CENTERLINE_POINTS: Final = 10
@@ -176,8 +181,10 @@ class Argoverse2Source:
     """Argoverse 2 scenarios: one folder per scenario id under ``root``.
 
     The focal track (``focal_track_id``) is FOCAL, scored tracks (``object_category == 2``) SCORED,
-    everything else context. History is 50 steps; the future is whatever the file holds beyond it
-    (60 for train/val, 0 for test).
+    everything else context. History is 50 steps; the future is the 60 steps after it (train/val) or
+    none (test). A scenario whose files do not fit together (a ``scenario_id`` column that names another
+    scenario, a folder holding another scenario's map, a focal track away from every lane of the map) is
+    yielded as a ScenarioError, as is one with another number of steps or without its focal track.
 
     Args:
         root: the split folder.
@@ -205,7 +212,8 @@ class Argoverse2Source:
             track_path = folder / f"scenario_{key}.parquet"
             map_path = folder / f"log_map_archive_{key}.json"
             try:
-                tracks, city, steps = _read_tracks(track_path)
+                tracks, city, steps = _read_tracks(track_path, str(key))
+                _check_map_file(map_path)
                 lanes = read_map(
                     map_path, centerline_points=self.centerline_points, lane_boundaries=self.lane_boundaries
                 )
@@ -215,18 +223,46 @@ class Argoverse2Source:
                     map=lanes,
                     hz=HZ,
                     history_steps=HISTORY_STEPS,
-                    future_steps=max(steps - HISTORY_STEPS, 0),
+                    future_steps=steps - HISTORY_STEPS,
                     city=city,
                     source=SOURCE,
                 )
                 scenario.validate()
+                _check_map_covers_focal(scenario, map_path)
             except ScenarioError as err:
                 yield err.located(scenario_id=str(key), path=str(track_path))
                 continue
             yield scenario
 
 
-def _read_tracks(path: Path) -> tuple[Tracks, str, int]:
+def _check_map_file(map_path: Path) -> None:
+    """Name another scenario's map left in the folder, rather than report a plain missing file."""
+    if map_path.is_file():
+        return
+    others = sorted(p.name for p in map_path.parent.glob("log_map_archive_*.json"))
+    if others:
+        raise ScenarioError(MAP_MISMATCH, f"no {map_path.name}; the folder holds {others[0]}, the map of another "
+                            f"scenario", path=str(map_path))
+    raise ScenarioError(UNREADABLE, f"map JSON {map_path.name} not found", path=str(map_path))
+
+
+def _check_map_covers_focal(scenario: Scenario, map_path: Path) -> None:
+    """A focal track whose current position is far from every lane point was recorded on another map."""
+    lanes = scenario.map.kind[scenario.map.polyline_index] == PolylineKind.LANE_CENTERLINE
+    tracks = scenario.tracks
+    (focal,) = scenario.focal_track_ids
+    rows = tracks.rows(tracks.index_of(focal))
+    observed = tracks.xy[rows][tracks.timestep[rows] <= scenario.current_step]
+    if not lanes.any() or observed.shape[0] == 0:
+        return  # no map at all is the vectorizer's empty_map; an unobserved focal its short_history
+    where = observed[-1]
+    nearest = float(np.sqrt(((scenario.map.xy[lanes] - where) ** 2).sum(axis=1).min()))
+    if nearest > MAP_MATCH_RADIUS_M:
+        raise ScenarioError(MAP_MISMATCH, f"the focal track {focal} is {nearest:.0f} m from every lane of "
+                            f"{map_path.name}: a map of another scenario?", path=str(map_path))
+
+
+def _read_tracks(path: Path, key: str) -> tuple[Tracks, str, int]:
     try:
         table = pq.read_table(path)
     except (OSError, pa.ArrowException) as exc:
@@ -249,9 +285,21 @@ def _read_tracks(path: Path) -> tuple[Tracks, str, int]:
         raise ScenarioError(INVALID, "a track has two rows at the same timestep", path=str(path))
     names = [str(v) for v in track_enc.dictionary.to_pylist()]
     ids = tuple(names[c] for c in tc[starts])
-    focal_ids = pc.unique(table.column("focal_track_id")).to_pylist()
+    if "scenario_id" in table.column_names:
+        ids_in_file = [v for v in pc.unique(table.column("scenario_id")).to_pylist() if v is not None]
+        if ids_in_file and ids_in_file != [key]:
+            raise ScenarioError(MAP_MISMATCH, f"its scenario_id column says {ids_in_file}, not the folder's {key}",
+                                path=str(path))
+    steps = int(st.max()) + 1
+    if steps not in SCENARIO_STEPS:
+        raise ScenarioError(INVALID, f"{steps} timesteps; Argoverse 2 scenarios have {SCENARIO_STEPS[0]} "
+                            f"({SCENARIO_STEPS[1]} in the test split): a truncated file?", path=str(path))
+    focal_ids = [v for v in pc.unique(table.column("focal_track_id")).to_pylist() if v is not None]
+    if not focal_ids:
+        raise ScenarioError(NO_TARGET, "no focal track (focal_track_id is empty)", path=str(path))
     if len(focal_ids) != 1 or focal_ids[0] not in names:
-        raise ScenarioError(INVALID, f"focal_track_id {focal_ids} does not name one track", path=str(path))
+        raise ScenarioError(NO_TARGET, f"focal_track_id {focal_ids} does not name one track of the file",
+                            path=str(path))
     type_enc = pc.dictionary_encode(table.column("object_type").combine_chunks())
     # The last entry is what a null type (code -1) becomes.
     type_lookup = np.array(
@@ -279,4 +327,4 @@ def _read_tracks(path: Path) -> tuple[Tracks, str, int]:
         size=np.full((starts.size, 2), np.nan, dtype=np.float32),
     )
     cities = pc.unique(table.column("city")).to_pylist()
-    return tracks, str(cities[0]) if len(cities) == 1 and cities[0] else "", int(st.max()) + 1
+    return tracks, str(cities[0]) if len(cities) == 1 and cities[0] else "", steps

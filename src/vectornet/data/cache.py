@@ -3,10 +3,16 @@
 A store keeps every field of every sample concatenated (vectors, polylines, per-sample arrays) with
 per-sample offsets, so :meth:`SampleStore.batch` is a handful of vectorized gathers rather than a
 Python loop over samples: it is the training input pipeline's hot path.
+
+A store carries the :class:`~vectornet.data.protocol.DataProtocol` its samples were made under (saved in
+every part file as JSON text, never pickled); a cache from before protocols were recorded takes its
+protocol from the cache's ``manifest.json``.
 """
 
 from __future__ import annotations
 
+import json
+import logging
 import os
 import re
 import tempfile
@@ -19,7 +25,9 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from vectornet.data.protocol import LEGACY_HZ, DataProtocol, ProtocolError, check_compatible
 from vectornet.data.sample import Batch, Sample
+from vectornet.vectorize.config import VectorizeConfig
 from vectornet.vectorize.features import NUM_FEATURES
 from vectornet.vectorize.resample import offsets_from_counts, ragged_arange
 
@@ -32,6 +40,9 @@ Str = npt.NDArray[np.str_]
 PART_GLOB: Final = "part-*.npz"
 _PART_RE: Final = re.compile(r"part-(\d+)\.npz$")
 FORMAT_VERSION: Final = 1
+MANIFEST: Final = "manifest.json"
+_PROTOCOL_KEY: Final = "data_protocol"
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -114,18 +125,49 @@ def _check_consistent(a: _Arrays, where: str) -> None:
         raise ValueError(f"{where}: inconsistent sample store arrays (offsets or lengths do not match)")
 
 
-class SampleStore:
-    """Flat storage of many :class:`~vectornet.data.sample.Sample` objects."""
+def _check_protocol(a: _Arrays, protocol: DataProtocol | None, where: str) -> None:
+    """A protocol must describe the arrays it labels (an empty store has no lengths to contradict it)."""
+    if protocol is None or a.target_polyline.shape[0] == 0:
+        return
+    shape = (a.history.shape[1], a.future.shape[1], a.vectors.shape[1])
+    claimed = (protocol.history_steps, protocol.future_steps, protocol.num_features)
+    if shape != claimed:
+        raise ProtocolError(f"{where}: samples have (history, future, features) {shape} but the data protocol "
+                            f"says {claimed}")
 
-    def __init__(self, arrays: _Arrays) -> None:
+
+def _legacy_protocol(cache_dir: Path, store: SampleStore) -> DataProtocol | None:
+    """The protocol of a cache whose parts record none, from its manifest's vectorize config."""
+    manifest = cache_dir / MANIFEST
+    try:
+        config = VectorizeConfig.from_dict(dict(json.loads(manifest.read_text(encoding="utf-8"))["config"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    logger.warning("cache %s records no data protocol (made by an older vectornet): taking it from %s at %g Hz; "
+                   "re-run vectornet preprocess to record it", cache_dir, MANIFEST, LEGACY_HZ)
+    return DataProtocol.from_vectorize(config, hz=LEGACY_HZ, history_steps=store.history_steps,
+                                       future_steps=store.future_steps)
+
+
+class SampleStore:
+    """Flat storage of many :class:`~vectornet.data.sample.Sample` objects.
+
+    Args:
+        arrays: the flat columns.
+        protocol: the data protocol the samples were made under; None when unknown.
+    """
+
+    def __init__(self, arrays: _Arrays, protocol: DataProtocol | None = None) -> None:
         _check_consistent(arrays, "sample store")
+        _check_protocol(arrays, protocol, "sample store")
         self._a = arrays
+        self._protocol = protocol
 
     # Construction and persistence.
 
     @staticmethod
-    def from_samples(samples: Sequence[Sample]) -> SampleStore:
-        """Concatenate samples (all with the same history and future lengths) into a store."""
+    def from_samples(samples: Sequence[Sample], protocol: DataProtocol | None = None) -> SampleStore:
+        """Concatenate samples (all with the same history and future lengths, made under ``protocol``) into a store."""
         if not samples:
             return SampleStore(_empty_arrays())
         lengths = {(s.history.shape[0], s.future.shape[0]) for s in samples}
@@ -150,17 +192,30 @@ class SampleStore:
                 heading=np.fromiter((s.heading for s in samples), np.float64, len(samples)),
                 scenario_ids=np.array([s.scenario_id for s in samples], dtype=np.str_),
                 track_ids=np.array([s.track_id for s in samples], dtype=np.str_),
-            )
+            ),
+            protocol,
         )
 
     @staticmethod
     def concatenate(stores: Sequence[SampleStore]) -> SampleStore:
-        """One store holding the samples of ``stores`` in order (empty stores are ignored)."""
-        parts = [s._a for s in stores if len(s)]
+        """One store holding the samples of ``stores`` in order (empty stores are ignored).
+
+        The result records the stores' protocol when every one records it.
+
+        Raises:
+            ProtocolError: when two stores record different protocols.
+        """
+        full = [s for s in stores if len(s)]
+        protocols = [s.protocol for s in full]
+        known = [p for p in protocols if p is not None]
+        for i, p in enumerate(known[1:], start=2):
+            check_compatible(known[0], p, what=f"sample store {i} of {len(known)} against the first")
+        protocol = known[0] if known and len(known) == len(full) else None
+        parts = [s._a for s in full]
         if not parts:
             return SampleStore(_empty_arrays())
         if len(parts) == 1:
-            return SampleStore(parts[0])
+            return SampleStore(parts[0], protocol)
         lengths = {(p.history.shape[1], p.future.shape[1]) for p in parts}
         if len(lengths) > 1:
             raise ValueError(f"stores have different (history, future) lengths: {sorted(lengths)}")
@@ -180,7 +235,8 @@ class SampleStore:
                 vector_offsets=cat_offsets("vector_offsets"),
                 polyline_offsets=cat_offsets("polyline_offsets"),
                 **merged,
-            )
+            ),
+            protocol,
         )
 
     def save(self, path: str | Path) -> None:
@@ -189,6 +245,8 @@ class SampleStore:
         path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {f: getattr(self._a, f) for f in _FIELDS}
         arrays["format_version"] = np.array(FORMAT_VERSION, dtype=np.int64)
+        if self._protocol is not None:
+            arrays[_PROTOCOL_KEY] = np.array(self._protocol.to_json(), dtype=np.str_)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         try:
             with os.fdopen(fd, "wb") as f:
@@ -215,7 +273,14 @@ class SampleStore:
             raise ValueError(f"{path}: sample store format version {version}, expected {FORMAT_VERSION}")
         arrays = _Arrays(**{f: contents[f] for f in _FIELDS})
         _check_consistent(arrays, str(path))
-        return SampleStore(arrays)
+        protocol = None
+        if _PROTOCOL_KEY in contents:
+            try:
+                protocol = DataProtocol.from_json(str(contents[_PROTOCOL_KEY]))
+            except ProtocolError as exc:
+                raise ValueError(f"{path}: {exc}") from None
+            _check_protocol(arrays, protocol, str(path))
+        return SampleStore(arrays, protocol)
 
     @staticmethod
     def part_files(cache_dir: str | Path) -> list[Path]:
@@ -225,19 +290,39 @@ class SampleStore:
 
     @staticmethod
     def load(cache_dir: str | Path) -> SampleStore:
-        """All parts present in a preprocessed cache folder, concatenated in chunk order."""
+        """All parts present in a preprocessed cache folder, concatenated in chunk order, with their protocol.
+
+        Raises:
+            FileNotFoundError: no such folder, or no part in it.
+            ValueError: an unreadable part, or parts made under different protocols (the message names the folder).
+        """
         cache_dir = Path(cache_dir)
         if not cache_dir.is_dir():
             raise FileNotFoundError(f"sample cache folder {cache_dir} does not exist")
         files = SampleStore.part_files(cache_dir)
         if not files:
             raise FileNotFoundError(f"sample cache folder {cache_dir} holds no {PART_GLOB} files")
-        return SampleStore.concatenate([SampleStore.load_file(p) for p in files])
+        try:
+            store = SampleStore.concatenate([SampleStore.load_file(p) for p in files])
+        except ProtocolError as exc:
+            raise ProtocolError(f"cache {cache_dir}: {exc}") from None
+        if store.protocol is None and len(store):
+            store = store.with_protocol(_legacy_protocol(cache_dir, store))
+        return store
 
     # Access.
 
     def __len__(self) -> int:
         return int(self._a.target_polyline.shape[0])
+
+    @property
+    def protocol(self) -> DataProtocol | None:
+        """The data protocol the samples were made under; None when unknown."""
+        return self._protocol
+
+    def with_protocol(self, protocol: DataProtocol | None) -> SampleStore:
+        """The same samples (arrays shared) labelled with ``protocol``."""
+        return SampleStore(self._a, protocol)
 
     @property
     def history_steps(self) -> int:
@@ -312,7 +397,8 @@ class SampleStore:
                 polyline_id_xy=a.polyline_id_xy[poly_rows],
                 polyline_offsets=offsets_from_counts(num_poly),
                 **{f: getattr(a, f)[idx] for f in _PER_SAMPLE},
-            )
+            ),
+            self._protocol,
         )
 
     def batch(self, indices: npt.ArrayLike) -> Batch:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import logging
 import multiprocessing
 import os
 import sys
@@ -26,16 +27,17 @@ from typing import Any, Final, NamedTuple
 from tqdm import tqdm
 
 from vectornet.data import readers
-from vectornet.data.cache import SampleStore
+from vectornet.data.cache import MANIFEST, SampleStore
+from vectornet.data.protocol import ProtocolGuard
 from vectornet.data.sample import Sample
 from vectornet.data.scenario import Scenario
 from vectornet.data.source import ScenarioSource
-from vectornet.data.tables import MAP_FILE, TableSource
+from vectornet.data.tables import DEFAULT_UNKNOWN_MAP_KIND, DROP, INVALID_SCENARIO, MAP_FILE, TableSource
 from vectornet.errors import INVALID, UNREADABLE, ScenarioError
 from vectornet.vectorize.config import TARGET_MODES, VectorizeConfig
 from vectornet.vectorize.vectorize import vectorize_scenario
 
-MANIFEST: Final = "manifest.json"
+logger = logging.getLogger(__name__)
 DEFAULT_CHUNK_SIZE: Final = 256
 MAX_EXAMPLES: Final = 5
 FORMATS: Final = ("tables", "argoverse1", "argoverse2")
@@ -81,7 +83,9 @@ class _Report:
     samples: int = 0
     skipped: dict[str, int] = field(default_factory=dict)
     examples: list[dict[str, str]] = field(default_factory=list)
+    unknown_map_kinds: dict[str, int] = field(default_factory=dict)  # map polylines per unknown kind name
     error: dict[str, str] | None = None  # the first bad scenario of a strict run
+    data_protocol: dict[str, Any] | None = None  # of the chunk's samples; None when it has none
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -150,6 +154,8 @@ def _process(task: _Task) -> dict[str, Any]:
     config = VectorizeConfig.from_dict(task.config)
     samples: list[Sample] = []
     skipped: Counter[str] = Counter()
+    guard = ProtocolGuard(config)
+    source: ScenarioSource | None = None
     try:
         source = readers.open_source(task.fmt, task.path, **task.options)
         results: Iterator[tuple[str, Scenario | ScenarioError]] = _load_each(source, list(task.keys))
@@ -160,7 +166,9 @@ def _process(task: _Task) -> dict[str, Any]:
         report.scenarios += 1
         if isinstance(result, Scenario):
             try:
-                samples.extend(vectorize_scenario(result, config))
+                scene_samples = vectorize_scenario(result, config)
+                guard.admit(result.hz, scene_samples, scenario_id=result.scenario_id)
+                samples.extend(scene_samples)
                 continue
             except ScenarioError as exc:
                 result = exc
@@ -174,10 +182,12 @@ def _process(task: _Task) -> dict[str, Any]:
             report.error = {"key": key, "reason": err.reason, "message": err.detail, "path": err.path or task.path}
             break
     report.skipped = dict(skipped)
+    report.unknown_map_kinds = source.unknown_map_kinds() if isinstance(source, TableSource) else {}
     report.samples = len(samples)
+    report.data_protocol = None if guard.protocol is None else guard.protocol.to_dict()
     if report.error is None:
         out = Path(task.output_dir)
-        SampleStore.from_samples(samples).save(out / f"{part_name(task.chunk)}.npz")
+        SampleStore.from_samples(samples, guard.protocol).save(out / f"{part_name(task.chunk)}.npz")
         # The JSON report is written last: its presence marks the chunk as done.
         _write_json_atomic(out / f"{part_name(task.chunk)}.json", report.to_dict())
     return report.to_dict()
@@ -227,12 +237,16 @@ def _manifest(
     num_keys: int,
 ) -> dict[str, Any]:
     skipped: Counter[str] = Counter()
+    unknown_kinds: Counter[str] = Counter()
     examples: list[dict[str, str]] = []
     for chunk in sorted(reports):
         skipped.update(reports[chunk].get("skipped", {}))
+        unknown_kinds.update(reports[chunk].get("unknown_map_kinds", {}))
         examples.extend(reports[chunk].get("examples", []))
     scenarios = sum(int(r.get("scenarios", 0)) for r in reports.values())
     samples = sum(int(r.get("samples", 0)) for r in reports.values())
+    # Parts that disagree are refused when the cache is loaded; the manifest then names no protocol.
+    protocols = {json.dumps(r["data_protocol"], sort_keys=True) for r in reports.values() if r.get("data_protocol")}
     return {
         "format": fmt,
         "input": input_path,
@@ -249,6 +263,8 @@ def _manifest(
         "samples_per_scenario": samples / scenarios if scenarios else 0.0,
         "skipped": dict(sorted(skipped.items())),
         "skipped_examples": examples[:MAX_EXAMPLES],
+        "unknown_map_kinds": dict(sorted(unknown_kinds.items())),
+        "data_protocol": json.loads(protocols.pop()) if len(protocols) == 1 else None,
     }
 
 
@@ -331,7 +347,17 @@ def preprocess(
     manifest = _manifest(fmt, in_path, config, digest, chunk_size, total, _done_reports(out, digest, chunks), len(keys))
     manifest["shard"] = [index, count]
     _write_json_atomic(out / MANIFEST, manifest)
+    _warn_unknown_map_kinds(in_path, manifest["unknown_map_kinds"], options)
     return manifest
+
+
+def _warn_unknown_map_kinds(in_path: str, counts: dict[str, int], options: dict[str, Any]) -> None:
+    """One warning per unknown map kind of the whole cache (workers only count them, so none warns twice)."""
+    policy = options.get("unknown_map_kind", DEFAULT_UNKNOWN_MAP_KIND)
+    outcome = {DROP: "left out", INVALID_SCENARIO: "skipped with their scenarios"}.get(policy, f"read as {policy}")
+    for name, polylines in counts.items():
+        logger.warning("%s: map kind %r is not a documented kind: %d polyline(s) %s (--source-option "
+                       "unknown_map_kind=KIND|drop|invalid, docs/formats.md)", in_path, name, polylines, outcome)
 
 
 def _input_keys(fmt: str, in_path: str, options: dict[str, Any], config: VectorizeConfig) -> list[str]:

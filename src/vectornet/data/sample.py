@@ -95,15 +95,17 @@ class Batch:
     scenario_ids: list[str]
     track_ids: list[str]
 
+    # The sizes are returned as the tensors give them (ints eagerly) and not through int(): under torch.export
+    # they are symbolic, and int() would bake the example batch's sizes into the exported graph.
     @property
     def num_scenes(self) -> int:
         """Number of scenes (targets) in the batch."""
-        return int(self.target_polyline.shape[0])
+        return self.target_polyline.shape[0]
 
     @property
     def num_polylines(self) -> int:
         """Total number of polylines."""
-        return int(self.polyline_scene.shape[0])
+        return self.polyline_scene.shape[0]
 
     @property
     def max_polylines(self) -> int:

@@ -11,10 +11,11 @@ import bisect
 import itertools
 import os
 import uuid
+from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Final
+from typing import Final, Literal, TypeAlias
 
 import numpy as np
 import numpy.typing as npt
@@ -31,6 +32,7 @@ from vectornet.data.scenario import (
     Tracks,
     TurnDirection,
 )
+from vectornet.data.spatial import concat_ranges
 from vectornet.errors import INVALID, UNREADABLE, ScenarioError
 
 TRACKS_FILE: Final = "tracks.parquet"
@@ -44,6 +46,18 @@ METADATA_KEYS: Final = ("hz", "history_steps", "future_steps")
 LOAD_GROUP: Final = 512
 # Scenarios per written row group; row-group statistics then let readers skip most of the file.
 WRITE_GROUP: Final = 256
+# Values of the ``unknown_map_kind`` option besides a kind name: what becomes of a map polyline whose kind is
+# not a PolylineKind (or is null). DROP leaves the polyline out; INVALID_SCENARIO skips its whole scenario.
+DROP: Final = "drop"
+INVALID_SCENARIO: Final = "invalid"
+# The default reads an unknown kind as a lane boundary, the map's generic line: painted or physical, with no
+# direction of travel and no closed shape, so the element adds "structure here" without a centerline's meaning
+# (the lane a vehicle follows) or a polygon's closing vector. Being an existing kind, it keeps the feature
+# width: caches and checkpoints made before stay valid.
+DEFAULT_UNKNOWN_MAP_KIND: Final = PolylineKind.LANE_BOUNDARY.name.lower()
+# How a null kind is named where unknown kinds are counted (manifest, warnings).
+NULL_KIND: Final = "<null>"
+UnknownKindPolicy: TypeAlias = PolylineKind | Literal["drop", "invalid"]
 
 _TRACKS_SCHEMA: Final = pa.schema(
     [
@@ -247,6 +261,21 @@ def _kind_lookup(values: list[str | None]) -> npt.NDArray[np.int8]:
     return np.array([*out, -1], dtype=np.int8)
 
 
+def _unknown_kind_policy(value: object, path: Path) -> UnknownKindPolicy:
+    if value == DROP:
+        return DROP
+    if value == INVALID_SCENARIO:
+        return INVALID_SCENARIO
+    if isinstance(value, str):
+        try:
+            return PolylineKind.parse(value)
+        except ValueError:
+            pass
+    kinds = ", ".join(k.name.lower() for k in PolylineKind)
+    raise ValueError(f"tables {path}: unknown_map_kind={value!r}: expected a map kind ({kinds}), "
+                     f"{DROP!r} or {INVALID_SCENARIO!r}")
+
+
 class TableSource:
     """Scenarios stored as ``tracks.parquet`` + ``map.parquet`` in one folder.
 
@@ -256,13 +285,25 @@ class TableSource:
 
     Args:
         path: the folder holding both files.
+        unknown_map_kind: what a map polyline of a kind outside :class:`PolylineKind`, or of a null kind,
+            becomes: read as this documented kind (default ``lane_boundary``), ``"drop"`` (left out) or
+            ``"invalid"`` (its scenario is skipped as invalid). :meth:`unknown_map_kinds` counts them.
+
+    Raises:
+        ValueError: ``unknown_map_kind`` is none of these.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, unknown_map_kind: str = DEFAULT_UNKNOWN_MAP_KIND) -> None:
         self.path = Path(path)
+        self._unknown_policy = _unknown_kind_policy(unknown_map_kind, self.path)
         self._tracks = _Parquet(self.path / TRACKS_FILE)
         self._map = _Parquet(self.path / MAP_FILE)
         self._keys: list[str] | None = None
+        self._unknown_kinds: Counter[str] = Counter()
+
+    def unknown_map_kinds(self) -> dict[str, int]:
+        """Map polylines per kind name outside :class:`PolylineKind` (null as ``<null>``) in the scenarios loaded."""
+        return dict(self._unknown_kinds)
 
     def has_map(self) -> bool:
         """Whether the folder holds ``map.parquet``."""
@@ -313,7 +354,10 @@ class TableSource:
             i = position[key]
             try:
                 tracks, city = track_part(i, key)
-                lines = map_part(i, key) if map_part is not None else MapPolylines.empty()
+                lines = MapPolylines.empty()
+                if map_part is not None:
+                    self._unknown_kinds.update(map_part.unknown_kinds(i))
+                    lines = map_part(i, key)
                 scenario = Scenario(key, tracks, lines, hz, history, future, city, source)
                 scenario.validate()
             except ScenarioError as err:
@@ -379,9 +423,11 @@ class TableSource:
         o, g = split.order, split.group_starts
         n = len(o)
         kind_codes, kind_names = _codes(table.column("kind"))
-        kinds = _kind_lookup(kind_names)[kind_codes[o][g]] if n else np.zeros(0, np.int8)
-        bad_kind = np.zeros(len(keys), dtype=np.bool_)
-        bad_kind[split.group_key[kinds < 0]] = True
+        group_codes = kind_codes[o][g] if n else np.zeros(0, np.int64)
+        kinds = _kind_lookup(kind_names)[group_codes]
+        unknown = kinds < 0
+        if isinstance(self._unknown_policy, PolylineKind):
+            kinds[unknown] = self._unknown_policy
 
         def flag(name: str) -> npt.NDArray[np.bool_]:
             if name not in table.column_names:
@@ -402,7 +448,10 @@ class TableSource:
         return _MapPart(
             path=f.path,
             split=split,
-            bad_kind=bad_kind,
+            unknown_policy=self._unknown_policy,
+            unknown=unknown,
+            kind_code=group_codes,
+            kind_names=tuple(kind_names),
             ids=pid[o][g],
             kind=kinds,
             xy=np.stack([_float(table, "x", np.float64, n)[o], _float(table, "y", np.float64, n)[o]], axis=1),
@@ -462,7 +511,10 @@ class _TrackPart:
 class _MapPart:
     path: Path
     split: _Split
-    bad_kind: npt.NDArray[np.bool_]
+    unknown_policy: UnknownKindPolicy
+    unknown: npt.NDArray[np.bool_]  # per polyline: its kind is not a PolylineKind, or null
+    kind_code: npt.NDArray[np.int64]  # per polyline: index of its kind in kind_names, -1 for null
+    kind_names: tuple[str | None, ...]
     ids: npt.NDArray[np.int64]
     kind: npt.NDArray[np.int8]
     xy: npt.NDArray[np.float64]
@@ -472,16 +524,25 @@ class _MapPart:
     speed_limit: npt.NDArray[np.float32]
     mark_type: npt.NDArray[np.object_]
 
+    def unknown_kinds(self, i: int) -> Counter[str]:
+        """Polylines per unknown kind name (as written, NULL_KIND for null) in requested key ``i``."""
+        _, _, g0, g1 = _group_range(self.split, i)
+        codes = self.kind_code[g0:g1][self.unknown[g0:g1]].tolist()
+        return Counter(NULL_KIND if c < 0 else str(self.kind_names[c]) for c in codes)
+
     def __call__(self, i: int, key: str) -> MapPolylines:
-        if self.bad_kind[i]:
-            raise ScenarioError(INVALID, "unknown or null map kind", scenario_id=key, path=str(self.path))
+        r0, r1, g0, g1 = _group_range(self.split, i)
+        unknown = self.unknown[g0:g1]
+        if self.unknown_policy == INVALID_SCENARIO and unknown.any():
+            names = sorted(self.unknown_kinds(i))
+            raise ScenarioError(INVALID, f"unknown map kind(s) {names} (unknown_map_kind={INVALID_SCENARIO})",
+                                scenario_id=key, path=str(self.path))
         if self.split.duplicate_key[i]:
             raise ScenarioError(
                 INVALID, "a polyline has two rows with the same point_index", scenario_id=key, path=str(self.path)
             )
-        r0, r1, g0, g1 = _group_range(self.split, i)
         offsets = np.append(self.split.group_starts[g0:g1], r1) - r0
-        return MapPolylines(
+        lines = MapPolylines(
             ids=self.ids[g0:g1],
             kind=self.kind[g0:g1],
             offsets=offsets.astype(np.int64),
@@ -492,6 +553,25 @@ class _MapPart:
             speed_limit=self.speed_limit[g0:g1],
             mark_type=tuple(str(m) for m in self.mark_type[g0:g1]),
         )
+        return _drop_polylines(lines, unknown) if self.unknown_policy == DROP and unknown.any() else lines
+
+
+def _drop_polylines(lines: MapPolylines, drop: npt.NDArray[np.bool_]) -> MapPolylines:
+    keep = ~drop
+    counts = np.diff(lines.offsets)[keep]
+    offsets = np.zeros(counts.size + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    return MapPolylines(
+        ids=lines.ids[keep],
+        kind=lines.kind[keep],
+        offsets=offsets,
+        xy=lines.xy[concat_ranges(lines.offsets[:-1][keep], lines.offsets[1:][keep])],
+        turn_direction=lines.turn_direction[keep],
+        has_traffic_control=lines.has_traffic_control[keep],
+        is_intersection=lines.is_intersection[keep],
+        speed_limit=lines.speed_limit[keep],
+        mark_type=tuple(m for m, k in zip(lines.mark_type, keep, strict=True) if k),
+    )
 
 
 def _names(

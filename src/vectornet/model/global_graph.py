@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Final
+from typing import Final, cast
 
 import torch
 from torch import nn
@@ -44,8 +44,10 @@ class SceneLayout:
     def build(polyline_scene: torch.Tensor, polyline_offsets: torch.Tensor) -> SceneLayout:
         """Layout of a batch from its ``polyline_scene`` and ``polyline_offsets``."""
         counts = polyline_offsets[1:] - polyline_offsets[:-1]
-        num_scenes = int(counts.shape[0])
-        pmax = int(counts.max().item())
+        # No int(): under torch.export both are symbolic sizes (pmax a data-dependent one), and int() would bake in
+        # the example batch's values; eagerly they are plain ints already.
+        num_scenes = counts.shape[0]
+        pmax = cast(int, counts.max().item())
         index = torch.arange(polyline_scene.shape[0], device=polyline_scene.device)
         flat = index - polyline_offsets.index_select(0, polyline_scene) + polyline_scene * pmax
         key_valid = torch.arange(pmax, device=counts.device).unsqueeze(0) < counts.unsqueeze(1)

@@ -26,9 +26,7 @@ def recent_velocities(history: torch.Tensor, history_valid: torch.Tensor, hz: fl
     velocity = (history[:, 1:] - history[:, :-1]) * (hz / SPEED_SCALE_MPS)
     both = history_valid[:, 1:] & history_valid[:, :-1]
     velocity = velocity * both.unsqueeze(-1).to(velocity.dtype)
-    steps = velocity.shape[1]
-    if steps >= KINEMATIC_STEPS:
-        velocity = velocity[:, steps - KINEMATIC_STEPS :]
-    else:
-        velocity = F.pad(velocity, (0, 0, KINEMATIC_STEPS - steps, 0))
+    # Pad then keep the last steps, whatever the history length: no branch on it, so an exported graph (ONNX)
+    # takes any history length, as this function does.
+    velocity = F.pad(velocity, (0, 0, KINEMATIC_STEPS, 0))[:, -KINEMATIC_STEPS:]
     return velocity.reshape(velocity.shape[0], KINEMATIC_FEATURES)

@@ -26,17 +26,23 @@ DISTANCE_SCALE_M: Final = 10.0
 EXTRA_PER_NEIGHBOUR: Final = 2
 
 
-def polyline_distances(batch: Batch) -> torch.Tensor:
-    """``[sum P]``: each polyline's distance from its scene's origin (closest point of any of its segments)."""
+def polyline_squared_distances(batch: Batch) -> torch.Tensor:
+    """``[sum P]``: each polyline's squared distance from its scene's origin (closest point of any of its segments).
+
+    Squared, because the polylines are sorted on it: these elementary ops round the same in every runtime, while
+    torch's CPU ``sqrt`` and ``norm`` differ from ONNX Runtime's in the last bit for about 1 % of the values, enough
+    to swap two polylines that are equidistant to within it. :func:`nearest_polylines` takes the root of the few
+    it selects.
+    """
     start = batch.vectors[:, X_START : Y_START + 1]
     delta = batch.vectors[:, X_END : Y_END + 1] - start
     length2 = (delta * delta).sum(dim=1)
     # Projection of the origin on the segment, clamped to it; a zero-length segment is its start point.
     t = (-(start * delta).sum(dim=1) / length2.clamp(min=1e-12)).clamp(0.0, 1.0)
     closest = start + t.unsqueeze(1) * delta
-    distance = closest.norm(dim=1)
-    out: torch.Tensor = distance.new_full((batch.num_polylines,), float("inf")).scatter_reduce(
-        0, batch.vector_polyline, distance, reduce="amin", include_self=True
+    squared = (closest * closest).sum(dim=1)
+    out: torch.Tensor = squared.new_full((batch.num_polylines,), float("inf")).scatter_reduce(
+        0, batch.vector_polyline, squared, reduce="amin", include_self=True
     )
     return out
 
@@ -53,12 +59,12 @@ def other_agents(batch: Batch) -> torch.Tensor:
 
 
 def nearest_polylines(
-    distance: torch.Tensor, offsets: torch.Tensor, layout: SceneLayout, k: int, candidates: torch.Tensor
+    squared_distance: torch.Tensor, offsets: torch.Tensor, layout: SceneLayout, k: int, candidates: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Each scene's ``k`` candidate polylines nearest its origin.
+    """Each scene's ``k`` candidate polylines nearest its origin; equidistant ones in polyline order.
 
     Args:
-        distance: ``[sum P]`` :func:`polyline_distances`.
+        squared_distance: ``[sum P]`` :func:`polyline_squared_distances`.
         offsets: the batch's ``polyline_offsets``.
         layout: the batch's scene layout.
         k: polylines per scene.
@@ -68,26 +74,31 @@ def nearest_polylines(
         ``(index [B, k], distance [B, k])``: global polyline indices, nearest first, and their distances; a scene
         with fewer than ``k`` candidates has ``-1`` and ``inf`` in its missing slots.
     """
-    distance = distance.masked_fill(~candidates, float("inf"))
-    dense = distance.new_full((layout.num_scenes * layout.max_polylines,), float("inf"))
-    dense = dense.index_copy(0, layout.flat, distance).view(layout.num_scenes, layout.max_polylines)
-    take = min(k, layout.max_polylines)
-    negated, position = torch.topk(-dense, take, dim=1)
-    nearest = -negated
+    squared_distance = squared_distance.masked_fill(~candidates, float("inf"))
+    dense = squared_distance.new_full((layout.num_scenes * layout.max_polylines,), float("inf"))
+    dense = dense.index_copy(0, layout.flat, squared_distance).view(layout.num_scenes, layout.max_polylines)
+    # sym_min and an unconditional (possibly empty) pad instead of min() and an if: under torch.export the largest
+    # scene is a data-dependent size, which neither a Python min nor a branch can read.
+    take: int = torch.sym_min(k, layout.max_polylines)  # type: ignore[no-untyped-call]
+    # A stable sort, not topk: topk orders equidistant polylines as its kernel happens to, which changed a scene's
+    # forecast with the batch it was in (its width) and differs in ONNX Runtime; and about one Argoverse 1 scene in
+    # six has two map polylines at exactly the same distance (lane pieces sharing the closest point). Ties go in
+    # polyline order, in any batch and runtime.
+    ordered = torch.sort(dense, dim=1, stable=True)
+    nearest, position = ordered.values[:, :take].sqrt(), ordered.indices[:, :take]
     index = (position + offsets[:-1].unsqueeze(1)).masked_fill(torch.isinf(nearest), -1)
-    if take < k:
-        pad = k - take
-        index = torch.cat([index, index.new_full((layout.num_scenes, pad), -1)], dim=1)
-        nearest = torch.cat([nearest, nearest.new_full((layout.num_scenes, pad), float("inf"))], dim=1)
+    pad = k - take
+    index = torch.cat([index, index.new_full((layout.num_scenes, pad), -1)], dim=1)
+    nearest = torch.cat([nearest, nearest.new_full((layout.num_scenes, pad), float("inf"))], dim=1)
     return index, nearest
 
 
 def nearest_features(
-    polylines: torch.Tensor, distance: torch.Tensor, offsets: torch.Tensor, layout: SceneLayout, k: int,
+    polylines: torch.Tensor, squared_distance: torch.Tensor, offsets: torch.Tensor, layout: SceneLayout, k: int,
     candidates: torch.Tensor,
 ) -> torch.Tensor:
     """``[B, k * (D + EXTRA_PER_NEIGHBOUR)]``: the nearest candidates' features ``[B, k, D]``, distance and flag."""
-    index, distance = nearest_polylines(distance, offsets, layout, k, candidates)
+    index, distance = nearest_polylines(squared_distance, offsets, layout, k, candidates)
     present = index >= 0
     features = polylines.index_select(0, index.clamp(min=0).reshape(-1)).view(*index.shape, -1)
     features = features * present.unsqueeze(-1).to(features.dtype)

@@ -12,8 +12,9 @@ Forward pass on a ragged :class:`~vectornet.data.sample.Batch`:
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -29,7 +30,7 @@ from vectornet.model.neighbours import (
     map_polylines,
     nearest_features,
     other_agents,
-    polyline_distances,
+    polyline_squared_distances,
 )
 from vectornet.model.node_completion import NodeCompletionHead, sample_node_mask
 from vectornet.model.subgraph import PolylineSubgraph
@@ -40,9 +41,11 @@ from vectornet.vectorize.features import NUM_FEATURES, Y_END
 class ModelConfig:
     """Architecture and auxiliary-task settings.
 
-    The encoder (subgraph, global graph, node completion) is the paper's §4.1.4 model. Two decoder options go
-    beyond the paper and are on by default, because on the 3,552 Argoverse 1 training sequences available here
-    the paper's decoder does not beat constant velocity within its 25-epoch schedule (README, docs/results.md):
+    The encoder (subgraph, global graph) is the paper's §4.1.4 model. The paper's auxiliary node completion
+    (§3.4, ``node_completion``) is off by default: on Argoverse 1 val it measured worse at the paper's schedule
+    (docs/experiments.md). Two decoder options go beyond the paper and are on by default, because on the 3,552
+    Argoverse 1 training sequences available here the paper's decoder does not beat its own history-only twin
+    within its 25-epoch schedule (docs/experiments.md):
 
     * ``target_skip``: the decoder reads the target's own polyline feature beside its global-graph output. The
       paper decodes the global output alone, a softmax-weighted mix of value vectors that must first learn to
@@ -61,7 +64,7 @@ class ModelConfig:
     * ``coord_scale_m``: the coordinate columns are divided by this many metres before the first subgraph layer,
       an exact reparametrisation of its weights that only changes the starting point (docs/model.md); 1 is off.
 
-    :meth:`paper` returns the paper's model exactly (all of these off).
+    :meth:`paper` returns the paper's model exactly (node completion on, all of these off).
     """
 
     in_features: int = NUM_FEATURES
@@ -74,9 +77,8 @@ class ModelConfig:
     future_steps: int = 30
     modes: int = 1
     decoder_hidden: int = 64
-    node_completion: bool = True
+    node_completion: bool = False
     mask_ratio: float = 0.15
-    node_loss_weight: float = 1.0
     target_skip: bool = True
     cv_residual: bool = True
     history_skip: bool = False
@@ -85,6 +87,10 @@ class ModelConfig:
     agent_skip: int = 0
     coord_scale_m: float = 1.0
     hz: float = 10.0
+    # Keys that older versions wrote into checkpoints and run configs, dropped when those are read so they keep
+    # loading. node_loss_weight never reached the loss (train.alpha weighs node completion), so dropping it
+    # changes no model, whatever its value.
+    RETIRED_KEYS: ClassVar[frozenset[str]] = frozenset({"node_loss_weight"})
 
     def __post_init__(self) -> None:
         positive = ("in_features", "hidden", "subgraph_layers", "global_layers", "global_width", "heads",
@@ -97,8 +103,6 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.global_width={self.global_width} is not divisible by heads={self.heads}")
         if not 0.0 <= self.mask_ratio <= 1.0:
             raise ValueError(f"ModelConfig.mask_ratio must be in [0, 1], got {self.mask_ratio}")
-        if self.node_loss_weight < 0.0:
-            raise ValueError(f"ModelConfig.node_loss_weight must be >= 0, got {self.node_loss_weight}")
         for name in ("lane_skip", "agent_skip"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
@@ -111,8 +115,8 @@ class ModelConfig:
     @classmethod
     def paper(cls, **changes: Any) -> ModelConfig:
         """The paper's model exactly: the decoder reads only the global-graph output, no constant-velocity prior."""
-        paper = {"target_skip": False, "cv_residual": False, "history_skip": False, "attention_logit_scale": None,
-                 "lane_skip": 0, "agent_skip": 0}
+        paper = {"node_completion": True, "target_skip": False, "cv_residual": False, "history_skip": False,
+                 "attention_logit_scale": None, "lane_skip": 0, "agent_skip": 0}
         return cls(**{**paper, **changes})
 
     def to_dict(self) -> dict[str, Any]:
@@ -120,13 +124,22 @@ class ModelConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error (a typo must not silently fall back to a default)."""
+    def without_retired_keys(cls, data: Mapping[str, Any]) -> dict[str, Any]:
+        """``data`` less :attr:`RETIRED_KEYS`: a config an older version stored, as this one reads it."""
+        return {k: v for k, v in data.items() if k not in cls.RETIRED_KEYS}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ModelConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a typo must not silently fall back to a default).
+
+        :attr:`RETIRED_KEYS` are dropped, so checkpoints written before their removal still load.
+        """
+        current = cls.without_retired_keys(data)
         known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
+        unknown = sorted(set(current) - known)
         if unknown:
             raise ValueError(f"unknown ModelConfig keys {unknown}; expected a subset of {sorted(known)}")
-        return cls(**data)
+        return cls(**current)
 
 
 @dataclass
@@ -219,8 +232,8 @@ class VectorNet(nn.Module):
                                                (self.config.agent_skip, other_agents)) if k]
         if not picks:
             return []
-        distance = polyline_distances(batch)
-        return [nearest_features(polylines, distance, batch.polyline_offsets, layout, k, select(batch))
+        squared_distance = polyline_squared_distances(batch)
+        return [nearest_features(polylines, squared_distance, batch.polyline_offsets, layout, k, select(batch))
                 for k, select in picks]
 
     def _masked_rows(self, batch: Batch, node_mask: torch.Tensor) -> torch.Tensor:

@@ -1,12 +1,15 @@
 """Checkpoints: tensors and plain Python types only, written atomically, loaded with ``weights_only=True``.
 
 A checkpoint is a dict with ``format`` (:data:`CHECKPOINT_FORMAT`), ``model_config`` (the
-:class:`ModelConfig` as a dict), ``model`` (the state dict) and, for training checkpoints,
-``optimizer``, ``scheduler``, ``epoch`` (epochs completed), ``best_metric``, ``rng`` and ``run_config``.
+:class:`ModelConfig` as a dict), ``model`` (the state dict), ``data_protocol`` (the
+:class:`~vectornet.data.protocol.DataProtocol` of the training data as a dict; absent from checkpoints
+written before it was recorded) and, for training checkpoints, ``optimizer``, ``scheduler``, ``epoch``
+(epochs completed), ``best_metric``, ``rng`` and ``run_config``.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -14,10 +17,12 @@ from typing import Any, Final
 
 import torch
 
+from vectornet.data.protocol import CHECKPOINT_KEY, DataProtocol, ProtocolError, check_store
 from vectornet.errors import CheckpointError
 
 CHECKPOINT_FORMAT: Final = "vectornet-checkpoint-v1"
 _REQUIRED_KEYS: Final = ("format", "model_config", "model")
+logger = logging.getLogger(__name__)
 
 
 def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> Path:
@@ -72,7 +77,10 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 def check_model_config(path: str | Path, state: Mapping[str, Any], expected: Mapping[str, Any]) -> None:
     """Raise :class:`CheckpointError` naming the differing fields when the checkpoint's model config differs."""
-    found = dict(state["model_config"])
+    from vectornet.model.vectornet import ModelConfig
+
+    # An older checkpoint's retired keys are no difference: the run's config drops them too.
+    found = ModelConfig.without_retired_keys(state["model_config"])
     diffs = sorted(k for k in set(found) | set(expected) if found.get(k) != expected.get(k))
     if diffs:
         detail = ", ".join(f"{k}: checkpoint {found.get(k)!r} vs run {expected.get(k)!r}" for k in diffs)
@@ -130,3 +138,48 @@ def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[An
     load_model_state(path, model, state["model"])
     model.to(device).eval()
     return model, state
+
+
+def checkpoint_protocol(path: str | Path, state: Mapping[str, Any]) -> DataProtocol | None:
+    """The data protocol a checkpoint was trained under; None for a checkpoint that predates recording it.
+
+    Raises:
+        CheckpointError: when the recorded protocol is malformed.
+    """
+    if CHECKPOINT_KEY not in state:
+        return None
+    try:
+        return DataProtocol.from_dict(dict(state[CHECKPOINT_KEY]))
+    except (ProtocolError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {path}: invalid {CHECKPOINT_KEY}: {exc}") from None
+
+
+def check_checkpoint_data(
+    path: str | Path, state: Mapping[str, Any], store: Any, *, data: str = "the data", needs_future: bool = True
+) -> None:
+    """Refuse to run the checkpoint at ``path`` (its dict ``state``) on ``store`` made under another protocol.
+
+    A checkpoint without a recorded protocol (an older one) is checked on its horizon only, with a logged
+    warning; a store that records none is checked on its lengths and feature width
+    (:func:`vectornet.data.protocol.check_store`).
+
+    Args:
+        path: the checkpoint file, for the message.
+        state: the checkpoint dict (:func:`load_checkpoint`).
+        store: the sample store the model is about to run on.
+        data: names the store in the message (e.g. the cache folder).
+        needs_future: off (predicting, submitting), history-only data such as a test split is accepted.
+
+    Raises:
+        ProtocolError: (a ValueError) in one line naming what differs.
+        CheckpointError: when the checkpoint's recorded protocol is malformed.
+    """
+    expected = checkpoint_protocol(path, state)
+    if expected is None:
+        logger.warning("checkpoint %s records no data protocol (written by an older vectornet): only the horizon "
+                       "of %s is checked against it", path, data)
+        horizon, found = dict(state["model_config"]).get("future_steps"), int(store.future_steps)
+        if horizon is not None and len(store) and found != int(horizon) and (needs_future or found > 0):
+            raise ProtocolError(f"{data} for checkpoint {path}: {found} future steps, the model predicts {horizon}")
+        return
+    check_store(expected, store, what=f"{data} for checkpoint {path}", needs_future=needs_future)

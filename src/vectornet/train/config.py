@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import types
 import typing
@@ -25,6 +26,7 @@ from vectornet.vectorize.config import VectorizeConfig
 DeviceName = Literal["auto", "cpu", "cuda"]
 SECTIONS: Final = ("data", "model", "train")
 DEFAULT_CONFIG_RESOURCE: Final = "default.yaml"
+logger = logging.getLogger(__name__)
 
 
 class ConfigError(ValueError):
@@ -45,8 +47,11 @@ class DataConfig:
         synthetic_train: when ``train`` is None, generate this many synthetic scenes in memory instead.
         synthetic_val: synthetic validation scenes generated in memory when ``val`` is None.
         synthetic_seed: seed of the synthetic scenes (validation scenes use ``synthetic_seed + 1``).
+        synthetic_protocol: time split of the synthetic scenes (:data:`vectornet.data.synthetic.PROTOCOLS`):
+            "argoverse1" (2 s history, 3 s future) or "argoverse2" (5 s history, 6 s future), both at 10 Hz.
         targets: target selection of in-memory vectorization ("focal" or "all": every moving vehicle).
-        hz: sampling rate of the trajectories, used for the DE@ts metrics.
+        hz: sampling rate of the trajectories (the DE@ts metrics and the model's constant-velocity prior). None
+            (the default) takes it from the training data's protocol; a number is checked against it.
         include_map: in-memory vectorization keeps the map polylines (false: the "none" context of the
             ablations, as ``vectornet preprocess --no-map`` does for a cache).
         include_agents: in-memory vectorization keeps the other agents (``--no-agents`` for a cache).
@@ -58,8 +63,9 @@ class DataConfig:
     synthetic_train: int = 0
     synthetic_val: int = 0
     synthetic_seed: int = 0
+    synthetic_protocol: Literal["argoverse1", "argoverse2"] = "argoverse1"
     targets: Literal["focal", "focal_and_scored", "all"] = "all"
-    hz: float = 10.0
+    hz: float | None = None
     include_map: bool = True
     include_agents: bool = True
 
@@ -118,7 +124,7 @@ class TrainConfig:
     weight_decay: float = 0.0
     grad_clip: float | None = None
     alpha: float = 1.0
-    traj_nll: Literal["gaussian", "laplace"] = "gaussian"
+    traj_nll: Literal["gaussian", "laplace"] = "laplace"
     nll_beta: float = 0.0
     mirror_prob: float = 0.0
     ema_decay: float = 0.0
@@ -151,14 +157,37 @@ class RunConfig:
         """The :class:`vectornet.model.vectornet.ModelConfig` of this run.
 
         The model's sampling rate (its constant-velocity prior) is the data's ``hz``: one fact, one setting.
+        Before :meth:`for_data` has filled in the data's rate and horizon, unset ones keep ModelConfig's defaults.
         """
         from vectornet.model.vectornet import ModelConfig
 
         model = dict(self.model)
-        if "hz" in model and float(model["hz"]) != float(self.data.hz):
-            raise ConfigError(f"model.hz={model['hz']} contradicts data.hz={self.data.hz}; set data.hz only")
-        model["hz"] = float(self.data.hz)
+        if self.data.hz is not None:
+            if "hz" in model and float(model["hz"]) != float(self.data.hz):
+                raise ConfigError(f"model.hz={model['hz']} contradicts data.hz={self.data.hz}; set data.hz only")
+            model["hz"] = float(self.data.hz)
         return ModelConfig.from_dict(model)
+
+    def for_data(self, *, hz: float, future_steps: int, origin: str) -> RunConfig:
+        """The same configuration with the training data's sampling rate and horizon filled in.
+
+        Both come from the data (``origin`` names it in the message); a value set by hand is a check, not an
+        override, because a model trained for another horizon than its data's cannot learn it.
+
+        Raises:
+            ConfigError: when ``data.hz``, ``model.hz`` or ``model.future_steps`` is set and differs from the data's.
+        """
+        for key, given in (("data.hz", self.data.hz), ("model.hz", self.model.get("hz"))):
+            if given is not None and float(given) != float(hz):
+                raise ConfigError(f"{key}={given} contradicts the {hz:g} Hz of {origin}; leave it unset (it comes "
+                                  f"from the data) or use data made at {given} Hz")
+        given_steps = self.model.get("future_steps")
+        if given_steps is not None and int(given_steps) != int(future_steps):
+            raise ConfigError(f"model.future_steps={given_steps} contradicts the {future_steps} future steps of "
+                              f"{origin}; leave it unset (the horizon comes from the data) or preprocess with "
+                              f"--future-steps {given_steps}")
+        data = dataclasses.replace(self.data, hz=float(hz))
+        return dataclasses.replace(self, data=data, model={**self.model, "future_steps": int(future_steps)})
 
     def to_dict(self) -> dict[str, Any]:
         """Plain, YAML/JSON-serialisable dict with the three sections."""
@@ -207,10 +236,15 @@ def _model_section(model: Mapping[str, Any], origin: str) -> dict[str, Any]:
     from vectornet.model.vectornet import ModelConfig
 
     hints = typing.get_type_hints(ModelConfig)
-    unknown = set(model) - {f.name for f in fields(ModelConfig)}
+    # A run config.yaml written before a key was retired still carries it; `train --resume` reads that file.
+    for key in sorted(set(model) & ModelConfig.RETIRED_KEYS):
+        logger.warning("%s.%s is retired and ignored (it never changed the model)", origin, key)
+    current = ModelConfig.without_retired_keys(model)
+    known = {f.name for f in fields(ModelConfig)}
+    unknown = set(current) - known
     if unknown:
-        raise ConfigError(f"{origin}: unknown key(s) {sorted(unknown)}; known: {sorted(hints)}")
-    return {key: _coerce(value, hints[key], f"{origin}.{key}") for key, value in model.items()}
+        raise ConfigError(f"{origin}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    return {key: _coerce(value, hints[key], f"{origin}.{key}") for key, value in current.items()}
 
 
 def _build(cls: Any, values: Mapping[str, Any], origin: str) -> Any:

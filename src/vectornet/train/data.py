@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
+from vectornet.data.protocol import DataProtocol, ProtocolGuard, check_compatible, recorded_protocol
 from vectornet.data.sample import Batch, Sample
 from vectornet.data.source import ScenarioSource
 from vectornet.errors import ScenarioError
@@ -24,29 +25,39 @@ I64 = npt.NDArray[np.int64]
 logger = logging.getLogger(__name__)
 
 
+class Vectorized(NamedTuple):
+    """What :func:`vectorize_source` gives."""
+
+    samples: list[Sample]
+    skipped: Counter[str]  # skip counts per ScenarioError reason
+    protocol: DataProtocol | None  # of the samples; None when there is none
+
+
 def vectorize_source(
     source: ScenarioSource, config: VectorizeConfig, keys: Sequence[str] | None = None
-) -> tuple[list[Sample], Counter[str]]:
+) -> Vectorized:
     """Vectorize the scenarios ``keys`` (default: all) of ``source`` in memory.
 
-    Unusable scenes are counted by reason, not raised.
-
-    Returns:
-        The samples and the skip counts per :class:`ScenarioError` reason.
+    Unusable scenes (unreadable, no target, or another protocol than the first scene's) are counted by
+    reason, not raised.
     """
     from vectornet.vectorize.vectorize import vectorize_scenario
 
     samples: list[Sample] = []
     skipped: Counter[str] = Counter()
+    guard = ProtocolGuard(config)
     for item in source.load(source.keys() if keys is None else keys):
         if isinstance(item, ScenarioError):
             skipped[item.reason] += 1
             continue
         try:
-            samples.extend(vectorize_scenario(item, config))
+            scene_samples = vectorize_scenario(item, config)
+            guard.admit(item.hz, scene_samples, scenario_id=item.scenario_id)
         except ScenarioError as exc:
             skipped[exc.reason] += 1
-    return samples, skipped
+            continue
+        samples.extend(scene_samples)
+    return Vectorized(samples, skipped, guard.protocol)
 
 
 def source_store(
@@ -61,33 +72,48 @@ def source_store(
     """
     from vectornet.data.cache import SampleStore
 
-    samples, skipped = vectorize_source(source, config, keys)
+    samples, skipped, protocol = vectorize_source(source, config, keys)
     if skipped:
         logger.info("%s skipped: %s", name, dict(skipped))
     if not samples:
         raise ValueError(f"no usable samples in {name}: {dict(skipped)}")
-    return SampleStore.from_samples(samples)
+    return SampleStore.from_samples(samples, protocol)
 
 
-def synthetic_store(num_scenarios: int, seed: int, config: VectorizeConfig) -> Any:
-    """A :class:`SampleStore` of ``num_scenarios`` synthetic scenes generated and vectorized in memory."""
-    from vectornet.data.synthetic import SyntheticSource
+def synthetic_store(num_scenarios: int, seed: int, config: VectorizeConfig, protocol: str = "argoverse1") -> Any:
+    """A :class:`SampleStore` of ``num_scenarios`` synthetic scenes generated and vectorized in memory.
 
-    return source_store(
-        SyntheticSource(num_scenarios, seed=seed), config, f"{num_scenarios} synthetic scenes (seed {seed})"
-    )
+    ``protocol`` is the scenes' time split, one of :data:`vectornet.data.synthetic.PROTOCOLS`.
+    """
+    from vectornet.data.synthetic import SyntheticSource, protocol_config
+
+    source = SyntheticSource(num_scenarios, seed=seed, config=protocol_config(protocol))
+    return source_store(source, config, f"{num_scenarios} {protocol}-protocol synthetic scenes (seed {seed})")
 
 
 def _load_caches(path: str | Path | list[str]) -> tuple[Any, list[int]]:
-    """The cache at ``path``, or the caches of a list concatenated in order, and how many samples each gave."""
+    """The cache at ``path``, or the caches of a list concatenated in order, and how many samples each gave.
+
+    Raises:
+        ProtocolError: when two caches were made under different data protocols (the message names both).
+    """
     from vectornet.data.cache import SampleStore
 
-    parts = [SampleStore.load(Path(p)) for p in (path if isinstance(path, list) else [path])]
+    paths = path if isinstance(path, list) else [path]
+    parts = [SampleStore.load(Path(p)) for p in paths]
+    named = [(p, recorded_protocol(part)) for p, part in zip(paths, parts, strict=True) if len(part)]
+    known = [(p, protocol) for p, protocol in named if protocol is not None]
+    for p, protocol in known[1:]:
+        check_compatible(known[0][1], protocol, what=f"cache {p} cannot train beside cache {known[0][0]}")
     return SampleStore.concatenate(parts), [len(part) for part in parts]
 
 
 def load_store(path: str | Path | list[str]) -> Any:
-    """Every shard of the preprocessed cache at ``path``; of several caches, concatenated in order."""
+    """Every shard of the preprocessed cache at ``path``; of several caches, concatenated in order.
+
+    Raises:
+        ProtocolError: when the caches were made under different data protocols.
+    """
     return _load_caches(path)[0]
 
 
@@ -106,14 +132,14 @@ def build_stores(data: DataConfig) -> Stores:
         train, sizes = _load_caches(data.train)
         order = EpochOrder(tuple(sizes), None if data.train_weights is None else tuple(data.train_weights))
     elif data.synthetic_train > 0:
-        train = synthetic_store(data.synthetic_train, data.synthetic_seed, vcfg)
+        train = synthetic_store(data.synthetic_train, data.synthetic_seed, vcfg, data.synthetic_protocol)
         order = EpochOrder((len(train),))
     else:
         raise ValueError("no training data: set data.train to a preprocessed cache or data.synthetic_train > 0")
     if data.val is not None:
         val = load_store(data.val)
     elif data.synthetic_val > 0:
-        val = synthetic_store(data.synthetic_val, data.synthetic_seed + 1, vcfg)
+        val = synthetic_store(data.synthetic_val, data.synthetic_seed + 1, vcfg, data.synthetic_protocol)
     else:
         val = None
     return Stores(train, val, order)

@@ -1,28 +1,33 @@
-"""Evaluation (ADE, DE@ts, minADE/minFDE/MR@6), the constant-velocity comparison, and Parquet predictions."""
+"""Evaluation (ADE, DE@ts, minADE/minFDE/MR/brier-minFDE@6), the constant-velocity comparison, and the prediction table.
+
+Writing predictions to files is :class:`vectornet.predictor.Predictor`'s (``write_parquet``).
+"""
 
 from __future__ import annotations
 
 import csv
 import json
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
+from vectornet.data.protocol import sampling_rate
 from vectornet.data.sample import Batch, to_map_frame
 
-HEADLINE_KEYS: Final = ("ADE", "DE@1s", "DE@2s", "DE@3s")
+# minFDE@1 is the final displacement at the horizon (3 s on Argoverse 1, 6 s on Argoverse 2) of the top mode.
+HEADLINE_KEYS: Final = ("ADE", "DE@1s", "DE@2s", "DE@3s", "minFDE@1")
 # Inference precisions: "bf16" runs the model under torch.autocast (matmuls in bfloat16, reductions and the
 # outputs in float32). Its speed-up depends on the CPU and threads, and on Argoverse 1 val it moved DE@3s by
 # 5 mm (docs/training.md). Training always runs in float32.
 PRECISIONS: Final = ("fp32", "bf16")
-MULTIMODAL_KEYS: Final = ("minADE@6", "minFDE@6", "MR@6")
+# brier-minFDE@6 is Argoverse 2's ranking metric (minFDE@6 plus the Brier score of the chosen mode; metrics.py).
+MULTIMODAL_KEYS: Final = ("minADE@6", "minFDE@6", "MR@6", "brier-minFDE@6")
 CONSTANT_VELOCITY: Final = "constant_velocity"
 
 
@@ -33,7 +38,6 @@ def iter_batches(store: Any, batch_size: int, indices: npt.NDArray[np.int64] | N
         yield store.batch(idx[start : start + batch_size])
 
 
-@torch.no_grad()
 def predict_batches(
     model: torch.nn.Module,
     store: Any,
@@ -44,12 +48,20 @@ def predict_batches(
     precision: str = "fp32",
 ) -> Iterator[tuple[Batch, Any]]:
     """Run ``model`` in eval mode over the store; yields (CPU batch, CPU float32 prediction) pairs."""
+    return run_model(model, iter_batches(store, batch_size, indices), device=device, precision=precision)
+
+
+@torch.no_grad()
+def run_model(
+    model: torch.nn.Module, batches: Iterable[Batch], *, device: torch.device, precision: str = "fp32"
+) -> Iterator[tuple[Batch, Any]]:
+    """Run ``model`` in eval mode on each batch at ``precision``; yields (CPU batch, CPU float32 prediction) pairs."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     was_training = model.training
     model.eval()
     try:
-        for batch in iter_batches(store, batch_size, indices):
+        for batch in batches:
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
                 pred = model(batch.to(device))
             yield batch, _prediction_to_cpu(pred)
@@ -81,18 +93,20 @@ def evaluate_model(
     *,
     batch_size: int = 256,
     device: torch.device | str = "cpu",
-    hz: float = 10.0,
+    hz: float | None = None,
     indices: npt.NDArray[np.int64] | None = None,
     precision: str = "fp32",
 ) -> Any:
     """Accumulate the model's metrics over the store (or ``indices`` of it), at ``precision`` (:data:`PRECISIONS`).
+
+    ``hz`` (the DE@ts steps) defaults to the store's own rate (:func:`vectornet.data.protocol.sampling_rate`).
 
     Returns:
         The filled :class:`vectornet.metrics.MetricAccumulator`.
     """
     from vectornet.metrics import MetricAccumulator
 
-    acc = MetricAccumulator(hz=hz)
+    acc = MetricAccumulator(hz=sampling_rate(store, hz))
     for batch, pred in predict_batches(model, store, batch_size=batch_size, device=torch.device(device),
                                        indices=indices, precision=precision):
         acc.update(pred.trajectories, batch.future, batch.future_valid, mode_probabilities(pred.mode_logits),
@@ -101,12 +115,13 @@ def evaluate_model(
 
 
 def evaluate_constant_velocity(
-    store: Any, *, batch_size: int = 1024, hz: float = 10.0, indices: npt.NDArray[np.int64] | None = None
+    store: Any, *, batch_size: int = 1024, hz: float | None = None, indices: npt.NDArray[np.int64] | None = None
 ) -> Any:
-    """Accumulate the constant-velocity baseline's metrics over the same samples."""
+    """Accumulate the constant-velocity baseline's metrics over the samples (``hz`` as in :func:`evaluate_model`)."""
     from vectornet.baselines.constant_velocity import constant_velocity
     from vectornet.metrics import MetricAccumulator
 
+    hz = sampling_rate(store, hz)
     acc = MetricAccumulator(hz=hz)
     for batch in iter_batches(store, batch_size, indices):
         future = constant_velocity(batch.history, batch.history_valid, int(batch.future.shape[1]), hz=hz)
@@ -157,48 +172,40 @@ PREDICTION_SCHEMA: Final = pa.schema([
 ])
 
 
+class MapFrameOutputs(NamedTuple):
+    """A batch's predictions as reported: map-frame positions, mode probabilities and per-step scales."""
+
+    trajectories: npt.NDArray[np.float64]  # [B, K, T, 2], map frame
+    probabilities: npt.NDArray[np.float64]  # [B, K], softmax of the mode logits
+    scale: npt.NDArray[np.float64]  # [B, K, T], exp(log_scale): σ (Gaussian) or b (Laplace), metres
+
+
+def map_frame_outputs(batch: Batch, pred: Any) -> MapFrameOutputs:
+    """The model's target-frame outputs for ``batch`` turned into what is reported (:class:`MapFrameOutputs`)."""
+    origin = batch.origin.double().numpy()[:, None, None, :]
+    heading = batch.heading.double().numpy()[:, None, None]
+    return MapFrameOutputs(
+        trajectories=to_map_frame(pred.trajectories.double().numpy(), origin, heading),
+        probabilities=mode_probabilities(pred.mode_logits).double().numpy(),
+        scale=np.exp(pred.log_scale.double().numpy()),
+    )
+
+
 def prediction_table(batch: Batch, pred: Any) -> pa.Table:
     """One row per (target, mode, future step), positions in the map frame."""
-    traj = pred.trajectories.double().numpy()  # [B, K, T, 2]
-    b, k, t, _ = traj.shape
-    origin = batch.origin.numpy()[:, None, None, :]
-    heading = batch.heading.numpy()[:, None, None]
-    xy = to_map_frame(traj, origin, heading)
-    probs = mode_probabilities(pred.mode_logits).numpy()
-    scale = np.exp(pred.log_scale.float().numpy())
+    out = map_frame_outputs(batch, pred)
+    b, k, t, _ = out.trajectories.shape
     per_target = k * t
     return pa.table(
         {
             "scenario_id": np.repeat(np.asarray(batch.scenario_ids, dtype=object), per_target),
             "track_id": np.repeat(np.asarray(batch.track_ids, dtype=object), per_target),
             "mode": np.tile(np.repeat(np.arange(k, dtype=np.int16), t), b),
-            "probability": np.repeat(probs.astype(np.float32).reshape(-1), t),
+            "probability": np.repeat(out.probabilities.astype(np.float32).reshape(-1), t),
             "step": np.tile(np.arange(t, dtype=np.int16), b * k),
-            "x": xy[..., 0].reshape(-1),
-            "y": xy[..., 1].reshape(-1),
-            "scale": scale.astype(np.float32).reshape(-1),
+            "x": out.trajectories[..., 0].reshape(-1),
+            "y": out.trajectories[..., 1].reshape(-1),
+            "scale": out.scale.astype(np.float32).reshape(-1),
         },
         schema=PREDICTION_SCHEMA,
     )
-
-
-def write_predictions(
-    model: torch.nn.Module, store: Any, path: Path, *, batch_size: int = 256, device: torch.device | str = "cpu",
-    precision: str = "fp32",
-) -> int:
-    """Predict every sample at ``precision`` and write the map-frame trajectories as Parquet (atomically).
-
-    Returns:
-        The number of rows written.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    rows = 0
-    with pq.ParquetWriter(tmp, PREDICTION_SCHEMA) as writer:
-        for batch, pred in predict_batches(model, store, batch_size=batch_size, device=torch.device(device),
-                                           precision=precision):
-            table = prediction_table(batch, pred)
-            writer.write_table(table)
-            rows += table.num_rows
-    tmp.replace(path)
-    return rows

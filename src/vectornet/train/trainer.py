@@ -24,7 +24,21 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from vectornet.data.augment import mirror_scenes, random_flips
-from vectornet.train.checkpoint import check_model_config, load_checkpoint, load_model_state, save_checkpoint
+from vectornet.data.protocol import (
+    CHECKPOINT_KEY,
+    LEGACY_HZ,
+    DataProtocol,
+    ProtocolError,
+    check_store,
+    recorded_protocol,
+)
+from vectornet.train.checkpoint import (
+    check_checkpoint_data,
+    check_model_config,
+    load_checkpoint,
+    load_model_state,
+    save_checkpoint,
+)
 from vectornet.train.config import RunConfig
 from vectornet.train.data import EpochOrder, augment_seed, prefetch_batches, rank_steps, step_seed
 from vectornet.train.distributed import (
@@ -165,6 +179,28 @@ def validate(
     return _reduce_metrics(metrics, keys, ctx)
 
 
+def data_protocol(train_store: Any, val_store: Any | None) -> DataProtocol | None:
+    """The protocol the training data records (None when it records none), with the validation data checked against it.
+
+    Raises:
+        ProtocolError: when the validation data was made under another protocol, or (without a recorded
+            protocol) has other history or future lengths than the training data.
+    """
+    protocol = recorded_protocol(train_store)
+    if protocol is None:
+        logger.warning("the training data records no data protocol: its checkpoints will not carry one, so "
+                       "evaluate and predict cannot check the data they are given")
+        if val_store is not None:
+            lengths = (int(train_store.history_steps), int(train_store.future_steps))
+            found = (int(val_store.history_steps), int(val_store.future_steps))
+            if len(val_store) and found != lengths:
+                raise ProtocolError(f"validation data has (history, future) steps {found}, the training data "
+                                    f"{lengths}")
+    elif val_store is not None:
+        check_store(protocol, val_store, what="the validation data (against the training data)")
+    return protocol
+
+
 def train(
     config: RunConfig,
     run_dir: str | Path,
@@ -209,6 +245,11 @@ def train(
         if len(train_store) == 0:
             # Otherwise every epoch would run zero steps and the run would "finish" with an untrained model.
             raise ValueError("no training samples: the training store is empty")
+        if int(train_store.future_steps) == 0:
+            raise ValueError("the training data has no future steps (a history-only test split?): nothing to learn")
+        protocol = data_protocol(train_store, val_store)
+        hz = protocol.hz if protocol is not None else config.data.hz if config.data.hz is not None else LEGACY_HZ
+        config = config.for_data(hz=hz, future_steps=int(train_store.future_steps), origin="the training data")
         device = resolve_device(tc.device, ctx)
         if tc.num_threads is not None:
             torch.set_num_threads(tc.num_threads)
@@ -224,6 +265,7 @@ def train(
             last = out / LAST
             state = load_checkpoint(last)
             check_model_config(last, state, model_config.to_dict())
+            check_checkpoint_data(last, state, train_store, data="the training data")
             load_model_state(last, model, state.get(TRAINED_WEIGHTS, state["model"]))
             if average is not None:
                 load_model_state(last, average.model, state["model"])
@@ -310,6 +352,8 @@ def train(
                         "run_config": config.to_dict(),
                         "metrics": {k: float(v) for k, v in row.items()},
                     }
+                    if protocol is not None:
+                        state[CHECKPOINT_KEY] = protocol.to_dict()
                     if average is not None:
                         state[TRAINED_WEIGHTS] = model.state_dict()
                         state["average_steps"] = average.steps

@@ -153,7 +153,9 @@ def _select_targets(scenario: Scenario, config: VectorizeConfig, window: _Window
     if not candidate.any():
         what = (
             "focal track"
-            if config.targets != "all"
+            if config.targets == "focal"
+            else "focal or scored track"
+            if config.targets == "focal_and_scored"
             else f"track of types {list(config.target_object_types)}"
             + (f" observed at all {window.length} window steps" if config.target_full_window else "")
         )

@@ -1,9 +1,9 @@
 """Pictures like the paper's Figure 4: the prediction beside the target's global attention over the polylines.
 
 Left: lanes grey, other agents green, the target's history black, its ground-truth future pink, the
-predicted trajectories blue with their Gaussian scale as translucent circles. Right: every polyline
-shaded by the target's attention weight (brighter red = more attention). Everything is drawn in the
-target frame (the target at the origin heading +x), segment collections only, no loop per polyline.
+predicted trajectories blue with their predicted scale (Gaussian σ or Laplace b) as translucent circles.
+Right: every polyline shaded by the target's attention weight (brighter red = more attention). Everything is
+drawn in the target frame (the target at the origin heading +x), segment collections only, no loop per polyline.
 """
 
 from __future__ import annotations

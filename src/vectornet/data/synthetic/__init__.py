@@ -5,7 +5,7 @@ signs, and agents that follow lanes, turn, change lanes, follow each other (IDM)
 and yield to pedestrians; the focal vehicle's future is largely decided by the map and the traffic.
 """
 
-from vectornet.data.synthetic.config import SyntheticConfig
+from vectornet.data.synthetic.config import PROTOCOLS, SyntheticConfig, protocol_config
 from vectornet.data.synthetic.scene import SyntheticSource, generate_scenario, scenario_key
 
-__all__ = ["SyntheticConfig", "SyntheticSource", "generate_scenario", "scenario_key"]
+__all__ = ["PROTOCOLS", "SyntheticConfig", "SyntheticSource", "generate_scenario", "protocol_config", "scenario_key"]

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-from typing import Any
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, Final
 
 
 @dataclass(frozen=True)
@@ -117,3 +117,19 @@ class SyntheticConfig:
             raise ValueError(f"unknown synthetic config keys: {sorted(unknown)}")
         kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         return SyntheticConfig(**kwargs)
+
+
+ARGOVERSE1: Final = "argoverse1"
+ARGOVERSE2: Final = "argoverse2"
+# The benchmarks' time splits at 10 Hz: Argoverse 1 observes 2 s and predicts 3 s, Argoverse 2 observes 5 s
+# and predicts 6 s.
+_SPLITS: Final = {ARGOVERSE1: (20, 30), ARGOVERSE2: (50, 60)}
+PROTOCOLS: Final = tuple(_SPLITS)
+
+
+def protocol_config(name: str, base: SyntheticConfig | None = None) -> SyntheticConfig:
+    """``base`` (default: the defaults) with the 10 Hz time split of benchmark ``name`` (:data:`PROTOCOLS`)."""
+    if name not in _SPLITS:
+        raise ValueError(f"unknown synthetic protocol {name!r}; expected one of {list(PROTOCOLS)}")
+    history, future = _SPLITS[name]
+    return replace(base or SyntheticConfig(), hz=10.0, history_steps=history, future_steps=future)

@@ -1,0 +1,340 @@
+"""Export a VectorNet to ONNX, and run the exported file with ONNX Runtime behind the model's own call signature.
+
+:func:`export_checkpoint` (``vectornet export``) writes the inference path of a checkpoint's model as one ONNX
+graph with dynamic numbers of targets, polylines, vectors and history steps; node completion (training only) is
+not part of it. The graph's inputs are the :class:`~vectornet.data.sample.Batch` tensors the model reads
+(:data:`INPUTS`), its outputs the :class:`~vectornet.model.vectornet.Prediction` tensors (:data:`OUTPUTS`);
+docs/model.md ("Export") describes both for a user who feeds the graph from another language. The file also
+carries the model config and the checkpoint's data protocol as metadata, so it stands alone.
+
+:func:`load_runtime` loads a model for a runtime: ``"torch"`` a checkpoint, ``"onnxruntime"`` an exported file,
+as an :class:`OnnxRuntimeModel` that is called like the model (``Batch -> Prediction``). ``onnx``, ``onnxscript``
+and ``onnxruntime`` are the optional extra ``vectornet[onnx]``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import warnings
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import torch
+from torch import nn
+
+from vectornet.data.sample import Batch, Sample, collate
+from vectornet.errors import CheckpointError, MissingExtraError
+from vectornet.model.vectornet import ModelConfig, Prediction, VectorNet
+from vectornet.vectorize.features import NUM_CATEGORIES
+
+RUNTIMES: Final = ("torch", "onnxruntime")
+ONNX_FORMAT: Final = "vectornet-onnx-v1"
+# Opset 20: what torch 2.13's exporter emits; ONNX Runtime runs it from 1.17 on.
+OPSET: Final = 20
+INPUTS: Final = ("vectors", "vector_polyline", "polyline_scene", "polyline_category", "polyline_id_xy",
+                 "polyline_offsets", "target_polyline", "history", "history_valid")
+OUTPUTS: Final = ("trajectories", "log_scale", "mode_logits", "attention")
+META_FORMAT: Final = "vectornet.format"
+META_MODEL_CONFIG: Final = "vectornet.model_config"
+META_DATA_PROTOCOL: Final = "vectornet.data_protocol"
+# What `vectornet export` accepts as the largest output difference from PyTorch on its check batch (metres).
+PARITY_TOLERANCE_M: Final = 1e-4
+_EXTRA_HINT: Final = 'pip install "vectornet[onnx]" (onnx, onnxscript, onnxruntime)'
+# A PyTorch checkpoint is a zip archive; an ONNX file is a protobuf, which never starts with these bytes.
+_ZIP_MAGIC: Final = b"PK\x03\x04"
+
+
+def graph_inputs(batch: Batch) -> dict[str, torch.Tensor]:
+    """The tensors of ``batch`` that the exported graph takes, by input name."""
+    return {name: getattr(batch, name) for name in INPUTS}
+
+
+class _Graph(nn.Module):
+    """The model's inference path as a function of tensors, the form ``torch.onnx.export`` traces."""
+
+    def __init__(self, model: VectorNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, vectors: torch.Tensor, vector_polyline: torch.Tensor, polyline_scene: torch.Tensor,
+                polyline_category: torch.Tensor, polyline_id_xy: torch.Tensor, polyline_offsets: torch.Tensor,
+                target_polyline: torch.Tensor, history: torch.Tensor,
+                history_valid: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(trajectories, log_scale, mode_logits, attention)`` of the batch these tensors make."""
+        b = target_polyline.shape[0]
+        # The model reads no label, pose or id: they are empty stand-ins here, not graph inputs.
+        batch = Batch(vectors, vector_polyline, polyline_scene, polyline_category, polyline_id_xy, polyline_offsets,
+                      target_polyline, history, history_valid, future=history.new_zeros(b, 0, 2),
+                      future_valid=history_valid.new_zeros(b, 0), origin=history.new_zeros(b, 2, dtype=torch.float64),
+                      heading=history.new_zeros(b, dtype=torch.float64), scenario_ids=[], track_ids=[])
+        pred = self.model(batch)
+        return pred.trajectories, pred.log_scale, pred.mode_logits, pred.attention
+
+
+def example_batch(config: ModelConfig, *, scenes: int = 3, history_steps: int = 20, seed: int = 0) -> Batch:
+    """A random batch shaped for ``config``: the example the exporter traces, or a batch to check an export on.
+
+    Every dimension is at least 2 (the exporter would fix a dimension of size 0 or 1 to that value), and the
+    number of vectors, of polylines and of scenes differ from one another.
+    """
+    rng = np.random.default_rng(seed)
+    samples = []
+    for i in range(scenes):
+        counts = rng.integers(2, 9, size=int(rng.integers(5, 12)))
+        vectors = rng.normal(scale=10.0, size=(int(counts.sum()), config.in_features)).astype(np.float32)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        samples.append(Sample(
+            scenario_id=f"example-{i}", track_id="target", vectors=vectors,
+            vector_polyline=np.repeat(np.arange(counts.size, dtype=np.int64), counts),
+            polyline_category=rng.integers(0, NUM_CATEGORIES, size=counts.size).astype(np.int64),
+            polyline_id_xy=np.minimum.reduceat(vectors[:, :2], starts, axis=0), target_polyline=0,
+            history=np.cumsum(rng.normal(size=(history_steps, 2)), axis=0).astype(np.float32),
+            history_valid=rng.random(history_steps) > 0.1,
+            future=np.zeros((config.future_steps, 2), dtype=np.float32),
+            future_valid=np.ones(config.future_steps, dtype=np.bool_), origin=np.zeros(2), heading=0.0,
+        ))
+    return collate(samples)
+
+
+def _sort_stable(self: Any, stable: bool | None = None, dim: int = -1, descending: bool = False) -> Any:
+    """``aten::sort.stable`` in ONNX, which the exporter lacks: a TopK over the whole axis.
+
+    ONNX TopK breaks ties by the lower index, so it is a stable sort.
+    """
+    from onnxscript import opset20 as op
+
+    axis = dim % len(self.shape)
+    return op.TopK(self, op.Shape(self, start=axis, end=axis + 1), axis=axis, largest=descending, sorted=True)
+
+
+@contextlib.contextmanager
+def _quiet_loggers(*names: str) -> Iterator[None]:
+    """The named loggers at ERROR for the duration of a ``with`` block."""
+    loggers = [logging.getLogger(name) for name in names]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+
+
+def _require(module: str) -> Any:
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise MissingExtraError(f"{module} is not installed: {_EXTRA_HINT}") from None
+
+
+def export_onnx(
+    model: VectorNet, path: str | Path, *, example: Batch | None = None, metadata: Mapping[str, str] | None = None
+) -> Path:
+    """Write ``model``'s inference path to ``path`` as ONNX (atomically: a temp file, then a rename).
+
+    Args:
+        model: the model; exported in eval mode, and left in the mode it was in.
+        path: the ``.onnx`` file.
+        example: the batch to trace (default: :func:`example_batch`); the export does not depend on its sizes.
+        metadata: extra ``metadata_props`` (the model config is always recorded).
+
+    Returns:
+        The destination path.
+
+    Raises:
+        MissingExtraError: when onnx or onnxscript is not installed.
+    """
+    for module in ("onnx", "onnxscript"):
+        _require(module)
+    from torch.export import Dim
+
+    example = example if example is not None else example_batch(model.config)
+    targets, polylines, vectors, steps = Dim("B"), Dim("P"), Dim("V"), Dim("H")
+    shapes = {"vectors": {0: vectors}, "vector_polyline": {0: vectors}, "polyline_scene": {0: polylines},
+              "polyline_category": {0: polylines}, "polyline_id_xy": {0: polylines},
+              "polyline_offsets": {0: targets + 1}, "target_polyline": {0: targets},
+              "history": {0: targets, 1: steps}, "history_valid": {0: targets, 1: steps}}
+    graph = _Graph(model).eval()
+    was_training = model.training
+    dest = Path(path)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.{os.getpid()}.tmp")
+    try:
+        # The exporter reports each of its steps and a few harmless warnings (e.g. torchvision is absent).
+        with torch.no_grad(), warnings.catch_warnings(), _quiet_loggers("torch.onnx", "onnxscript", "onnx_ir"):
+            warnings.simplefilter("ignore")
+            program = torch.onnx.export(
+                graph, tuple(graph_inputs(example).values()), input_names=list(INPUTS), output_names=list(OUTPUTS),
+                opset_version=OPSET, dynamo=True, dynamic_shapes=shapes, verbose=False,
+                custom_translation_table={torch.ops.aten.sort.stable: _sort_stable},
+            )
+        if program is None:
+            raise RuntimeError("torch.onnx.export returned no program")
+        props = {META_FORMAT: ONNX_FORMAT, META_MODEL_CONFIG: json.dumps(model.config.to_dict()), **(metadata or {})}
+        program.model.metadata_props.update(props)
+        program.save(tmp, external_data=False)
+        os.replace(tmp, dest)
+    finally:
+        tmp.unlink(missing_ok=True)
+        model.train(was_training)
+    return dest
+
+
+def export_checkpoint(checkpoint: str | Path, output: str | Path, *, verify: bool = True) -> float | None:
+    """Export the model of ``checkpoint`` to ``output`` (``vectornet export``), with its config and data protocol.
+
+    With ``verify``, the file is run by ONNX Runtime on a batch with other sizes (targets, polylines, vectors,
+    history steps) than the traced example and compared with PyTorch; it only replaces ``output`` if it passes.
+
+    Returns:
+        The largest absolute difference of any output on that batch (metres for the trajectories), or None
+        without ``verify``.
+
+    Raises:
+        CheckpointError: when the checkpoint cannot be loaded, or the export differs from PyTorch by more
+            than :data:`PARITY_TOLERANCE_M`.
+        MissingExtraError: when the ``onnx`` extra is not installed.
+    """
+    from vectornet.data.protocol import CHECKPOINT_KEY
+    from vectornet.train.checkpoint import load_model
+
+    model, state = load_model(checkpoint, "cpu")
+    metadata = {}
+    if state.get(CHECKPOINT_KEY) is not None:
+        metadata[META_DATA_PROTOCOL] = json.dumps(state[CHECKPOINT_KEY])
+    dest = Path(output)
+    unverified = export_onnx(model, dest.with_name(f".{dest.name}.{os.getpid()}.unverified"), metadata=metadata)
+    try:
+        difference = None
+        if verify:
+            check = example_batch(model.config, scenes=5, history_steps=13, seed=1)
+            difference = max_difference(model, load_runtime(unverified, "onnxruntime")[0], check)
+            if difference > PARITY_TOLERANCE_M:
+                raise CheckpointError(f"export of checkpoint {checkpoint} to {dest}: ONNX Runtime differs from "
+                                      f"PyTorch by {difference:.3g} (> {PARITY_TOLERANCE_M}) on a check batch")
+        os.replace(unverified, dest)
+    finally:
+        unverified.unlink(missing_ok=True)
+    return difference
+
+
+def max_difference(reference: nn.Module, other: nn.Module, batch: Batch) -> float:
+    """The largest absolute difference between the outputs (:data:`OUTPUTS`) of two models on ``batch``."""
+    with torch.no_grad():
+        a, b = reference.eval()(batch), other.eval()(batch)
+    return max(float((getattr(a, name).float() - getattr(b, name).float()).abs().max()) for name in OUTPUTS)
+
+
+class OnnxRuntimeModel(nn.Module):
+    """An exported VectorNet run by ONNX Runtime, called like the model: ``model(batch) -> Prediction``.
+
+    It has no parameters; ``config`` is the exported model's :class:`ModelConfig`. The outputs are float32 CPU
+    tensors; ``node_pred`` and ``node_target`` are None (node completion is not exported).
+
+    Args:
+        path: the ``.onnx`` file (:func:`export_onnx`).
+        device: ``cpu``, or ``cuda`` where onnxruntime-gpu provides CUDA.
+        threads: ONNX Runtime's intra-op threads (default: torch's, ``torch.get_num_threads()``).
+
+    Raises:
+        MissingExtraError: when onnxruntime is not installed.
+        CheckpointError: when the file is not a vectornet ONNX export (the message names it).
+    """
+
+    def __init__(self, path: str | Path, device: torch.device | str = "cpu", threads: int | None = None) -> None:
+        super().__init__()
+        ort = _require("onnxruntime")
+        self.path = Path(path)
+        device = torch.device(device)
+        providers = ["CPUExecutionProvider"]
+        if device.type == "cuda":
+            if "CUDAExecutionProvider" not in ort.get_available_providers():
+                raise ValueError("--runtime onnxruntime on cuda needs onnxruntime-gpu (this onnxruntime has "
+                                 f"{ort.get_available_providers()})")
+            providers.insert(0, "CUDAExecutionProvider")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads if threads is not None else torch.get_num_threads()
+        options.inter_op_num_threads = 1
+        options.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(self.path), sess_options=options, providers=providers)
+        except Exception as exc:  # onnxruntime reports a bad file as several exception types
+            raise CheckpointError(f"ONNX file {self.path}: cannot be loaded: {str(exc).splitlines()[0]}") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if meta.get(META_FORMAT) != ONNX_FORMAT:
+            raise CheckpointError(f"ONNX file {self.path}: not a vectornet export (metadata {META_FORMAT} is "
+                                  f"{meta.get(META_FORMAT)!r}, expected {ONNX_FORMAT!r})")
+        self.config = ModelConfig.from_dict(json.loads(meta[META_MODEL_CONFIG]))
+        self.data_protocol: dict[str, Any] | None = (
+            json.loads(meta[META_DATA_PROTOCOL]) if META_DATA_PROTOCOL in meta else None
+        )
+
+    def forward(self, batch: Batch, node_mask: torch.Tensor | None = None) -> Prediction:
+        """Predict every target of ``batch`` (target frame), as :class:`~vectornet.model.vectornet.VectorNet`."""
+        if node_mask is not None:
+            raise ValueError("node completion (node_mask) is training only: it is not part of the exported graph")
+        if any(torch.is_autocast_enabled(kind) for kind in ("cpu", "cuda")):
+            raise ValueError("bf16 precision is PyTorch autocast: the ONNX graph runs in float32 (use fp32)")
+        if batch.vectors.shape[-1] != self.config.in_features:
+            raise ValueError(f"batch vectors have {batch.vectors.shape[-1]} features, the exported model "
+                             f"{self.path} expects {self.config.in_features}")
+        feed = {name: tensor.detach().cpu().numpy() for name, tensor in graph_inputs(batch).items()}
+        trajectories, log_scale, mode_logits, attention = (
+            torch.from_numpy(out) for out in self.session.run(list(OUTPUTS), feed)
+        )
+        return Prediction(trajectories, log_scale, mode_logits, attention, None, None)
+
+
+# What load_runtime gives: both are called as ``model(batch) -> Prediction`` and carry their ``config``.
+ForecastModel = VectorNet | OnnxRuntimeModel
+
+
+def load_runtime(
+    path: str | Path, runtime: str = "torch", device: torch.device | str = "cpu"
+) -> tuple[ForecastModel, dict[str, Any]]:
+    """The model at ``path`` for ``runtime``, in eval mode, and its checkpoint-like dict.
+
+    ``"torch"`` loads a checkpoint (:func:`~vectornet.train.checkpoint.load_model`); ``"onnxruntime"`` an
+    exported ``.onnx`` file as an :class:`OnnxRuntimeModel`, whose dict holds what the file records
+    (``model_config``, and ``data_protocol`` where the checkpoint had one), so the checks that read a
+    checkpoint's dict work on it too.
+
+    Raises:
+        ValueError: on an unknown runtime.
+        CheckpointError: when the file is of the other runtime's kind, or unreadable (the message names it).
+        MissingExtraError: for ``"onnxruntime"`` without the ``onnx`` extra.
+    """
+    from vectornet.data.protocol import CHECKPOINT_KEY
+    from vectornet.train.checkpoint import load_model
+
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime must be one of {list(RUNTIMES)}, got {runtime!r}")
+    p = Path(path)
+    is_zip = p.is_file() and _starts_with(p, _ZIP_MAGIC)
+    if runtime == "torch":
+        if p.is_file() and not is_zip and p.suffix == ".onnx":
+            raise CheckpointError(f"checkpoint {p}: an ONNX file; run it with --runtime onnxruntime")
+        return load_model(p, device)
+    if not p.is_file():
+        raise CheckpointError(f"ONNX file {p}: file not found")
+    if is_zip:
+        raise CheckpointError(f"ONNX file {p}: a PyTorch checkpoint, not an ONNX file; export it first with "
+                              f"`vectornet export --checkpoint {p} --output model.onnx`")
+    onnx_model = OnnxRuntimeModel(p, device).eval()
+    state: dict[str, Any] = {"format": ONNX_FORMAT, "model_config": onnx_model.config.to_dict()}
+    if onnx_model.data_protocol is not None:
+        state[CHECKPOINT_KEY] = onnx_model.data_protocol
+    return onnx_model, state
+
+
+def _starts_with(path: Path, magic: bytes) -> bool:
+    with path.open("rb") as f:
+        return f.read(len(magic)) == magic
