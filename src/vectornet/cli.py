@@ -230,6 +230,11 @@ def _store(args: argparse.Namespace) -> Any:
     raise ConfigError("give --data CACHE_DIR or --synthetic N")
 
 
+def _data_name(args: argparse.Namespace) -> str:
+    """What ``--data`` / ``--synthetic`` stands for, in messages."""
+    return f"cache {args.data}" if args.data is not None else f"{args.synthetic} synthetic scenes"
+
+
 def _checked_model(args: argparse.Namespace, device: Any, store: Any, *, needs_future: bool) -> Any:
     """The ``--checkpoint`` model on ``device``, refused when ``store`` was made under another data protocol.
 
@@ -239,8 +244,7 @@ def _checked_model(args: argparse.Namespace, device: Any, store: Any, *, needs_f
     from vectornet.train.checkpoint import check_checkpoint_data
 
     model, state = load_runtime(args.checkpoint, args.runtime, device)
-    data = f"cache {args.data}" if args.data is not None else f"{args.synthetic} synthetic scenes"
-    check_checkpoint_data(args.checkpoint, state, store, data=data, needs_future=needs_future)
+    check_checkpoint_data(args.checkpoint, state, store, data=_data_name(args), needs_future=needs_future)
     return model
 
 
@@ -318,8 +322,7 @@ def _predictor(args: argparse.Namespace) -> Any:
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
-    name = f"cache {args.data}" if args.data is not None else f"{args.synthetic} synthetic scenes"
-    rows = _predictor(args).write_parquet(_store(args), args.output, name=name)
+    rows = _predictor(args).write_parquet(_store(args), args.output, name=_data_name(args))
     logger.info("wrote %d rows to %s", rows, args.output)
     return 0
 
@@ -332,7 +335,7 @@ def _cmd_submit(args: argparse.Namespace) -> int:
     store = load_store(args.data)
     for warning in cache_warnings(args.data, args.format):
         logger.warning("%s", warning)
-    written = write_submission(args.format, predictor.iter_forecasts(store, name=f"cache {args.data}"), args.output)
+    written = write_submission(args.format, predictor.iter_forecasts(store, name=_data_name(args)), args.output)
     logger.info("wrote %s: %d scenarios, %d tracks, %d modes each", written.path, written.scenarios, written.tracks,
                 written.modes)
     return 0

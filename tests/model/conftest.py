@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import pytest
-import torch
 
 from vectornet.data.sample import Batch, Sample, collate
 from vectornet.vectorize.features import NUM_FEATURES
@@ -50,11 +49,3 @@ def random_batch(seed: int, polylines: Sequence[int] = (5, 9, 3)) -> Batch:
 def make_batch() -> Callable[..., Batch]:
     return random_batch
 
-
-@pytest.fixture
-def single_thread() -> Iterator[None]:
-    """Tiny training loops: one intra-op thread avoids oversubscription slowdowns on a shared 2-core runner."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)

@@ -105,7 +105,7 @@ def train(model: VectorNet, batch: Batch, steps: int, lr: float) -> tuple[list[f
     return losses, ades
 
 
-@pytest.mark.usefixtures("single_thread")
+@pytest.mark.usefixtures("one_thread")
 def test_tiny_model_overfits_a_handful_of_scenes() -> None:
     torch.manual_seed(0)
     losses, ades = train(VectorNet(SMALL), small_scenes(4), steps=300, lr=1e-2)
@@ -114,7 +114,7 @@ def test_tiny_model_overfits_a_handful_of_scenes() -> None:
     assert min(losses[-30:]) < losses[0] / 50
 
 
-@pytest.mark.usefixtures("single_thread")
+@pytest.mark.usefixtures("one_thread")
 def test_six_modes_train() -> None:
     torch.manual_seed(0)
     model = VectorNet(ModelConfig(hidden=16, global_width=16, decoder_hidden=32, modes=6, node_completion=True))
@@ -203,7 +203,7 @@ def test_paper_config_is_the_papers_decoder() -> None:
     assert ModelConfig.paper(hidden=128).hidden == 128
 
 
-@pytest.mark.usefixtures("single_thread")
+@pytest.mark.usefixtures("one_thread")
 def test_tiny_model_overfits_real_argoverse1_samples(shared_data: Path) -> None:
     from vectornet.data.tables import TableSource
     from vectornet.errors import ScenarioError
