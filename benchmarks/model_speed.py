@@ -1,40 +1,55 @@
 """Model speed on the paper's average scene (17 map + 59 agent polylines, 795 vectors) at batch 64.
 
-Measures, in one run: training throughput (forward + backward + Adam step, node completion on, targets/s),
-batched inference throughput (torch.inference_mode, targets/s), batch-1 latency (median ms), peak RSS, FLOPs per
-target (torch.utils.flop_counter: a multiply-add is 2 FLOPs; only matmuls are counted), and the machine's matmul
-GFLOP/s (a large torch.mm) to say how far inference is from the FLOP limit. Every figure is the median over
-repeats. Writes benchmarks/results/model_speed.json and .md.
+Measures, in one run, for each thread count: training throughput (forward + backward + Adam step, node
+completion on, targets/s), batched inference throughput (torch.inference_mode, targets/s), batch-1 latency
+(median ms), FLOPs per target (torch.utils.flop_counter: a multiply-add is 2 FLOPs; only matmuls are counted)
+and the machine's matmul GFLOP/s (a large torch.mm) to say how far inference is from the FLOP limit. Then the
+thread policy users get (:func:`vectornet.cpu.threads_for`, applied by the Predictor and by ``vectornet
+evaluate/predict``): batch-1 and batch-64 inference idle and beside one busy single-threaded process
+(``python -c "while True: pass"``, pinned nowhere) that this script spawns, with the fixed thread counts beside
+the policy. Optionally ONNX Runtime's batch-1 latency (``--onnx``) and torch.compile (``--compile``). Every
+figure is the median over repeats. The process keeps freed memory for reuse (:func:`vectornet.cpu.
+retain_freed_memory`), as the CLI, the Predictor and training do. Writes benchmarks/results/model_speed.json
+and .md.
 
-Reference (the closest public reproduction, same 2-core machine, same scene, batch 64): 216 targets/s training,
-~900 targets/s inference, 2.6 ms batch-1 latency.
+The model is the default one with the paper's node completion on (``ModelConfig(node_completion=True)``), the
+architecture the figures before issue 14 were measured on. Reference (the closest public reproduction, same
+2-core machine, same scene, batch 64): 216 targets/s training, ~900 targets/s inference, 2.6 ms batch-1 latency.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
 import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Final
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from vectornet.cpu import SMALL_BATCH_VECTORS, BusyCores, retain_freed_memory, threads_for, torch_threads
 from vectornet.data.paper_scene import paper_average_sample
 from vectornet.data.sample import Batch, collate
 from vectornet.losses import vectornet_loss
 from vectornet.model import ModelConfig, VectorNet, count_parameters
 
 RESULTS: Final = Path(__file__).resolve().parent / "results"
+MODEL: Final = ModelConfig(node_completion=True)
 REFERENCE: Final = {"train_targets_per_s": 216.0, "inference_targets_per_s": 900.0, "batch1_latency_ms": 2.6}
-GOAL: Final = {"train_targets_per_s": 650.0, "inference_targets_per_s": 2700.0, "batch1_latency_ms": 0.87}
+# Issue 14: 5x the reference (the latency goal is 0.5 ms, 5.2x).
+GOAL: Final = {"train_targets_per_s": 1080.0, "inference_targets_per_s": 4500.0, "batch1_latency_ms": 0.5}
 PAPER_GFLOPS_PER_TARGET: Final = 0.041
+BUSY_LOOP: Final = "while True: pass"
 
 
 def median_seconds(step: Callable[[], object], repeats: int, inner: int, warmup: int) -> float:
@@ -50,7 +65,8 @@ def median_seconds(step: Callable[[], object], repeats: int, inner: int, warmup:
     return statistics.median(times)
 
 
-def train_step(model: VectorNet, batch: Batch, generator: torch.Generator) -> Callable[[], object]:
+def train_step(model: Any, batch: Batch, generator: torch.Generator) -> Callable[[], object]:
+    """One training step as ``vectornet train`` takes it (Adam, node completion on)."""
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
 
     def step() -> object:
@@ -64,10 +80,24 @@ def train_step(model: VectorNet, batch: Batch, generator: torch.Generator) -> Ca
     return step
 
 
-def inference_step(model: VectorNet, batch: Batch, bf16: bool = False) -> Callable[[], object]:
+def inference_step(model: Callable[[Batch], object], batch: Batch, bf16: bool = False) -> Callable[[], object]:
+    """A forward under ``torch.inference_mode`` (and bfloat16 autocast with ``bf16``) on the current threads."""
     def step() -> object:
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             return model(batch)
+
+    return step
+
+
+def policy_step(
+    model: Callable[[Batch], object], batch: Batch, max_threads: int, busy: BusyCores
+) -> Callable[[], object]:
+    """A forward on the threads :func:`threads_for` picks for ``batch`` and the load, as the Predictor runs it."""
+    forward = inference_step(model, batch)
+
+    def step() -> object:
+        with torch_threads(threads_for(batch.vectors.shape[0], max_threads, busy.update())):
+            return forward()
 
     return step
 
@@ -89,9 +119,7 @@ def measure(args: argparse.Namespace, threads: int, batch: Batch, single: Batch)
     """Every timed figure with ``threads`` intra-op threads (a fresh model, same seed)."""
     torch.manual_seed(0)
     torch.set_num_threads(threads)
-    model = VectorNet(ModelConfig())
-    if args.compile:
-        model = torch.compile(model, dynamic=True)  # type: ignore[assignment]
+    model = VectorNet(MODEL)
     generator = torch.Generator().manual_seed(0)
     model.train()
     train_s = median_seconds(train_step(model, batch, generator), args.repeats, args.inner, args.warmup)
@@ -102,7 +130,7 @@ def measure(args: argparse.Namespace, threads: int, batch: Batch, single: Batch)
     infer_bf16_s = median_seconds(inference_step(model, batch, bf16=True), args.repeats, args.inner * 4, args.warmup)
     latency_bf16_s = median_seconds(inference_step(model, single, bf16=True), args.repeats, args.inner * 20,
                                     args.warmup * 10)
-    flops = flops_per_target(model, batch)
+    flops = flops_per_target(VectorNet(MODEL).eval(), batch)
     peak = matmul_gflops(args.matmul_size, args.repeats)
     infer_gflops = flops * batch.num_scenes / infer_s / 1e9
     return {
@@ -117,35 +145,121 @@ def measure(args: argparse.Namespace, threads: int, batch: Batch, single: Batch)
     }
 
 
-def pooling_ms(batch: Batch, hidden: int, repeats: int) -> dict[str, float]:
-    """Forward time of the per-polyline max-pool on ``[sum V, hidden]``: scatter_reduce vs segment_reduce."""
-    nodes = torch.rand(batch.vectors.shape[0], hidden)
-    index = batch.vector_polyline.unsqueeze(1).expand_as(nodes)
-    lengths = torch.bincount(batch.vector_polyline, minlength=batch.num_polylines)
-    out = nodes.new_zeros(batch.num_polylines, hidden)
-    candidates: dict[str, Callable[[], object]] = {
-        "scatter_reduce_amax": lambda: out.scatter_reduce(0, index, nodes, "amax", include_self=False),
-        "segment_reduce_max": lambda: torch.segment_reduce(nodes, "max", lengths=lengths),
+@contextlib.contextmanager
+def busy_process() -> Iterator[int]:
+    """One other single-threaded CPU-bound process running inside the block (its pid)."""
+    proc = subprocess.Popen([sys.executable, "-c", BUSY_LOOP])
+    try:
+        time.sleep(0.5)  # the interpreter starts and spins
+        yield proc.pid
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def contention(args: argparse.Namespace, batch: Batch, single: Batch) -> dict[str, Any]:
+    """Batch-1 latency and batch-64 inference idle and beside :func:`busy_process`: the policy and fixed threads."""
+    max_threads = max(args.threads)
+    torch.manual_seed(0)
+    model = VectorNet(MODEL).eval()
+    reps, inner = args.repeats, args.inner * 20
+    busy_cores = BusyCores()
+
+    def figures(latency_inner: int, fixed_inner: int) -> dict[str, float]:
+        out = {"policy_batch1_latency_ms": 1e3 * median_seconds(policy_step(model, single, max_threads, busy_cores),
+                                                               reps, latency_inner, args.warmup),
+               "policy_inference_targets_per_s": batch.num_scenes / median_seconds(
+                   policy_step(model, batch, max_threads, busy_cores), reps, args.inner, 1),
+               "busy_cores_estimate": busy_cores.update()}
+        for threads in args.threads:
+            with torch_threads(threads):
+                out[f"batch1_latency_ms_{threads}_threads"] = 1e3 * median_seconds(
+                    inference_step(model, single), reps, fixed_inner if threads > 1 else latency_inner, args.warmup)
+                out[f"inference_targets_per_s_{threads}_threads"] = batch.num_scenes / median_seconds(
+                    inference_step(model, batch), reps, args.inner, 1)
+        return out
+
+    idle = figures(inner, inner)
+    policy_idle = {"batch1": threads_for(single.vectors.shape[0], max_threads, busy_cores.update()),
+                   "batch64": threads_for(batch.vectors.shape[0], max_threads, busy_cores.update())}
+    with busy_process():
+        # The load estimate's next window starts here, with the busy process running.
+        busy_cores.update()
+        time.sleep(busy_cores.window_s)
+        # Two threads beside a busy process take ~20 ms a scene: fewer calls for the same information.
+        busy = figures(inner, max(2, inner // 20))
+        policy_busy = {"batch1": threads_for(single.vectors.shape[0], max_threads, busy_cores.update()),
+                       "batch64": threads_for(batch.vectors.shape[0], max_threads, busy_cores.update())}
+    return {
+        "policy_threads": {"idle": policy_idle, "busy": policy_busy},
+        "small_batch_vectors": SMALL_BATCH_VECTORS,
+        "idle": idle,
+        "busy": busy,
+        "busy_over_idle_batch1": busy["policy_batch1_latency_ms"] / idle["policy_batch1_latency_ms"],
+        "busy_process": BUSY_LOOP,
     }
-    return {name: 1e3 * median_seconds(f, repeats, inner=10, warmup=3) for name, f in candidates.items()}
+
+
+def compiled(args: argparse.Namespace, batch: Batch, single: Batch) -> dict[str, float]:
+    """torch.compile (dynamic shapes, one compile for every batch): inference per thread count, and its cost."""
+    torch.manual_seed(0)
+    model = VectorNet(MODEL).eval()
+    # The layout's largest scene size is read with .item(): traced as a symbolic size instead of a graph break.
+    torch._dynamo.config.capture_scalar_outputs = True
+    start = time.perf_counter()
+    fast: Any = torch.compile(model, dynamic=True)
+    inference_step(fast, collate([paper_average_sample(seed) for seed in range(3)]))()
+    out = {"compile_s": time.perf_counter() - start}
+    for threads in args.threads:
+        with torch_threads(threads):
+            out[f"inference_targets_per_s_{threads}_threads"] = batch.num_scenes / median_seconds(
+                inference_step(fast, batch), args.repeats, args.inner * 4, args.warmup)
+            out[f"batch1_latency_ms_{threads}_threads"] = 1e3 * median_seconds(
+                inference_step(fast, single), args.repeats, args.inner * 20, args.warmup * 10)
+    return out
+
+
+def onnx_latency(args: argparse.Namespace, single: Batch) -> dict[str, float]:
+    """ONNX Runtime's batch-1 latency per thread count (the model exported by ``vectornet export``'s code)."""
+    from vectornet.export import OnnxRuntimeModel, export_onnx
+
+    torch.manual_seed(0)
+    model = VectorNet(MODEL).eval()
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = export_onnx(model, Path(tmp) / "model.onnx")
+        for threads in args.threads:
+            step = inference_step(OnnxRuntimeModel(path, threads=threads), single)
+            seconds = median_seconds(step, args.repeats, args.inner * 20, args.warmup * 10)
+            out[f"batch1_latency_ms_{threads}_threads"] = 1e3 * seconds
+    return out
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     load_before = os.getloadavg()
+    retained = retain_freed_memory()
     samples = [paper_average_sample(seed) for seed in range(args.batch)]
     batch, single = collate(samples), collate(samples[:1])
     by_threads = {str(t): measure(args, t, batch, single) for t in args.threads}
+    busy = contention(args, batch, single)
+    onnx = onnx_latency(args, single) if args.onnx else None
+    fast = compiled(args, batch, single) if args.compile else None
     torch.set_num_threads(1)
-    best = {
+    latencies = {f"eager_{t}_threads": r["batch1_latency_ms"] for t, r in by_threads.items()}
+    for runtime, figures in (("onnxruntime", onnx), ("compiled", fast)):
+        latencies.update({f"{runtime}_{t}_threads": (figures or {})[f"batch1_latency_ms_{t}_threads"]
+                          for t in args.threads if figures})
+    fastest = min(latencies, key=latencies.__getitem__)
+    model = VectorNet(MODEL).eval()
+    return {
         "train_targets_per_s": max(r["train_targets_per_s"] for r in by_threads.values()),
         "inference_targets_per_s": max(r["inference_targets_per_s"] for r in by_threads.values()),
-        "batch1_latency_ms": min(r["batch1_latency_ms"] for r in by_threads.values()),
-    }
-    model = VectorNet(ModelConfig()).eval()
-    return {
-        **best,
+        "batch1_latency_ms": latencies[fastest],
+        "batch1_latency_runtime": fastest,
         "by_threads": by_threads,
-        "max_pool_forward_ms_1_thread": pooling_ms(batch, ModelConfig().hidden, args.repeats),
+        "contention": busy,
+        "onnxruntime": onnx,
+        "compiled": fast,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "flops_per_target": flops_per_target(model, batch),
         "flops_per_target_batch1": flops_per_target(model, single),
@@ -154,9 +268,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "reference": REFERENCE,
         "goal": GOAL,
         "setup": {
+            "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "model": MODEL.to_dict(),
             "batch": args.batch, "threads": args.threads, "repeats": args.repeats, "inner": args.inner,
-            "compile": args.compile, "torch": torch.__version__, "python": platform.python_version(),
-            "cpu_count": os.cpu_count(), "load_average_before": load_before, "load_average_after": os.getloadavg(),
+            "compile": args.compile, "onnx": args.onnx, "retain_freed_memory": retained,
+            "torch": torch.__version__, "python": platform.python_version(), "machine": platform.processor() or
+            platform.machine(), "cpu_count": os.cpu_count(), "load_average_before": load_before,
+            "load_average_after": os.getloadavg(),
             "scene": "paper_average_sample: 17 map polylines / 205 vectors, 59 agent polylines / 590 vectors",
         },
     }
@@ -170,15 +287,19 @@ def markdown(result: dict[str, Any]) -> str:
     ]
     lines = [
         "# Model speed (paper average scene, batch 64)", "",
-        "Best over the thread counts tried (per-thread figures in model_speed.json).", "",
-        "| figure | ours | reference | goal (3x) | vs reference |", "|---|---|---|---|---|",
+        "Best over the thread counts (and runtimes, for the latency) tried; per-thread figures in model_speed.json.",
+        "", "| figure | ours | reference | goal (5x) | vs reference | goal met |", "|---|---|---|---|---|---|",
     ]
     for label, key, fmt in rows:
-        ours, ref = result[key], REFERENCE[key]
-        speedup = ref / ours if key == "batch1_latency_ms" else ours / ref
-        lines.append(f"| {label} | {fmt.format(ours)} | {ref:g} | {GOAL[key]:g} | {speedup:.1f}x |")
+        ours, ref, goal = result[key], REFERENCE[key], GOAL[key]
+        lower = key == "batch1_latency_ms"
+        speedup = ref / ours if lower else ours / ref
+        met = ours <= goal if lower else ours >= goal
+        lines.append(f"| {label} | {fmt.format(ours)} | {ref:g} | {goal:g} | {speedup:.1f}x | "
+                     f"{'yes' if met else 'no'} |")
     setup = result["setup"]
-    lines += ["", "| threads | train targets/s | inference targets/s | batch-1 ms | inference % of matmul peak "
+    lines += ["", f"Fastest batch-1 runtime: {result['batch1_latency_runtime']}.", "",
+              "| threads | train targets/s | inference targets/s | batch-1 ms | inference % of matmul peak "
               "| bf16 inference targets/s | bf16 batch-1 ms |", "|---|---|---|---|---|---|---|"]
     for threads, r in result["by_threads"].items():
         lines.append(
@@ -187,19 +308,52 @@ def markdown(result: dict[str, Any]) -> str:
             f"(of {r['machine_matmul_gflops_per_s']:.1f} GFLOP/s) | {r['inference_bf16_targets_per_s']:.0f} | "
             f"{r['batch1_latency_bf16_ms']:.3f} |"
         )
+    busy = result["contention"]
+    idle_threads, busy_threads = busy["policy_threads"]["idle"], busy["policy_threads"]["busy"]
+    lines += ["", f"Beside one busy process (`python -c \"{busy['busy_process']}\"`), same run. Thread policy "
+              f"(vectornet.cpu.threads_for: one thread below {busy['small_batch_vectors']} vectors, else the "
+              f"cores other processes leave): batch 1 / 64 on {idle_threads['batch1']} / {idle_threads['batch64']} "
+              f"thread(s) idle, {busy_threads['batch1']} / {busy_threads['batch64']} busy (other processes' "
+              f"busy cores estimated {busy['idle']['busy_cores_estimate']:.2f} / "
+              f"{busy['busy']['busy_cores_estimate']:.2f}).", "",
+              "| | policy batch-1 ms | policy inference targets/s | "
+              + " | ".join(f"{t} thr batch-1 ms | {t} thr inference targets/s" for t in setup["threads"]) + " |",
+              "|---|---|---|" + "---|---|" * len(setup["threads"])]
+    for state in ("idle", "busy"):
+        r = busy[state]
+        lines.append(f"| {state} | {r['policy_batch1_latency_ms']:.3f} | {r['policy_inference_targets_per_s']:.0f} | "
+                     + " | ".join(f"{r[f'batch1_latency_ms_{t}_threads']:.3f} | "
+                                  f"{r[f'inference_targets_per_s_{t}_threads']:.0f}" for t in setup["threads"])
+                     + " |")
+    lines.append(f"\nBusy / idle batch-1 latency under the policy: {busy['busy_over_idle_batch1']:.2f}x (goal <= 2x).")
+    if result["onnxruntime"]:
+        lines.append("ONNX Runtime batch-1 ms: " + ", ".join(
+            f"{t} thread(s) {result['onnxruntime'][f'batch1_latency_ms_{t}_threads']:.3f}" for t in setup["threads"])
+            + ".")
+    if result["compiled"]:
+        c = result["compiled"]
+        lines.append(f"torch.compile(dynamic=True), compiled in {c['compile_s']:.0f} s: " + ", ".join(
+            f"{t} thread(s) batch-1 {c[f'batch1_latency_ms_{t}_threads']:.3f} ms / inference "
+            f"{c[f'inference_targets_per_s_{t}_threads']:.0f} targets/s" for t in setup["threads"]) + ".")
     lines += [
         "",
         f"- FLOPs per target (matmuls, 2 per multiply-add): {result['flops_per_target'] / 1e6:.1f} M "
         f"(paper: {PAPER_GFLOPS_PER_TARGET * 1e3:.0f} M)",
-        "- max-pool forward (ms, 1 thread): "
-        + ", ".join(f"{k} {v:.2f}" for k, v in result["max_pool_forward_ms_1_thread"].items()),
         f"- peak RSS {result['peak_rss_mib']:.0f} MiB; parameters (decoders excluded) "
         f"{result['parameters_excluding_decoder']:,}",
-        f"- threads {setup['threads']}, torch {setup['torch']}, compile={setup['compile']}, medians of "
-        f"{setup['repeats']} repeats; load average before/after {setup['load_average_before'][0]:.2f} / "
-        f"{setup['load_average_after'][0]:.2f} (the machine is shared: other jobs slow every figure)",
+        f"- threads {setup['threads']}, torch {setup['torch']}, compile={setup['compile']}, freed memory retained="
+        f"{setup['retain_freed_memory']}, medians of {setup['repeats']} repeats; load average before/after "
+        f"{setup['load_average_before'][0]:.2f} / {setup['load_average_after'][0]:.2f} (the machine is shared: "
+        "other jobs slow every figure)",
     ]
     return "\n".join(lines) + "\n"
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def main() -> None:
@@ -213,14 +367,16 @@ def main() -> None:
     parser.add_argument("--inner", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--matmul-size", type=int, default=2048)
-    parser.add_argument("--compile", action="store_true", help="also wrap the model in torch.compile")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time torch.compile(dynamic=True) inference at batch 64 and 1 (compiles once)")
+    parser.add_argument("--onnx", action="store_true", help="also time ONNX Runtime at batch 1 (exports the model)")
     parser.add_argument("--output", type=Path, default=RESULTS)
     args = parser.parse_args()
     result = run(args)
-    args.output.mkdir(parents=True, exist_ok=True)
-    (args.output / "model_speed.json").write_text(json.dumps(result, indent=2) + "\n")
     summary = markdown(result)
-    (args.output / "model_speed.md").write_text(summary)
+    args.output.mkdir(parents=True, exist_ok=True)
+    write_atomic(args.output / "model_speed.json", json.dumps(result, indent=2) + "\n")
+    write_atomic(args.output / "model_speed.md", summary)
     print(summary)
 
 

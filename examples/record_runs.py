@@ -6,7 +6,8 @@ Usage::
         --group vectornet runs/a runs/a-seed1 --group no_context runs/a-none \
         --command "vectornet train ..." [--command ...]
 
-Every run folder is one seed of its group. For each run the JSON holds the metrics of ``best.pt`` on the run's
+Every run folder is one seed of its group. For each run the JSON holds the metrics of ``best.pt`` (or, with
+``--checkpoint last``, of ``last.pt``) on the run's
 own validation cache (re-measured here, not read from the log), its seed, its whole resolved config, the
 best epoch and the per-epoch validation curve, and each cache's preprocess manifest (input folder, format and
 vectorization config), so the numbers can be traced to the data and the command that produced them. Each group
@@ -54,10 +55,10 @@ def _curve(run_dir: Path) -> list[dict[str, float]]:
                 for row in csv.DictReader(f)]
 
 
-def record_run(run_dir: Path) -> dict[str, Any]:
-    """The re-measured metrics and the provenance of one run folder."""
+def record_run(run_dir: Path, checkpoint: str = "best") -> dict[str, Any]:
+    """The re-measured metrics and the provenance of one run folder, from its ``best.pt`` or ``last.pt``."""
     config = load_config(run_dir / "config.yaml")
-    model, state = load_model(run_dir / "best.pt")
+    model, state = load_model(run_dir / f"{checkpoint}.pt")
     val = str(config.data.val)
     store = SampleStore.load(val)
     metrics = headline_metrics(evaluate_model(model, store, hz=config.data.hz).compute())
@@ -70,6 +71,7 @@ def record_run(run_dir: Path) -> dict[str, Any]:
         "best_epoch": int(best["epoch"]),
         "epochs": len(curve),
         "train_seconds": sum(row["seconds"] for row in curve),
+        "checkpoint": f"{checkpoint}.pt",
         "checkpoint_epoch": int(state.get("epoch", best["epoch"])),
         "config": config.to_dict(),
         "train_data": [_manifest(c) for c in _as_list(config.data.train)],
@@ -92,13 +94,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="a group name, then its run folders (one per seed); repeatable")
     parser.add_argument("--command", action="append", default=[], help="a command that produced the runs")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for the re-evaluation")
+    parser.add_argument("--checkpoint", choices=("best", "last"), default="best",
+                        help="which checkpoint of each run to re-measure (last: the end of the schedule)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     groups: dict[str, Any] = {}
     for name, *dirs in args.group:
         if not dirs:
             parser.error(f"--group {name} names no run folder")
-        runs = [record_run(Path(d)) for d in dirs]
+        runs = [record_run(Path(d), args.checkpoint) for d in dirs]
         groups[name] = {"seeds": [r["seed"] for r in runs], "summary": _summary(runs), "runs": runs}
     first = next(iter(groups.values()))
     reference = first["summary"]["DE@3s"]["mean"]

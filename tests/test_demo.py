@@ -53,3 +53,31 @@ def test_no_work_is_refused_before_anything_is_written(tmp_path: Path, name: str
     with pytest.raises(ValueError, match=rf"^{name} must be an integer >= \d, got {value}$"):
         _tiny(tmp_path / "demo", **{name: value})
     assert not (tmp_path / "demo").exists()
+
+
+def test_samples_are_read_lazily_from_a_temporary_cache_and_memory_is_recorded(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import dataclasses
+
+    import numpy as np
+
+    from vectornet import demo
+    from vectornet.data.synthetic import SyntheticSource
+    from vectornet.train.data import source_store
+
+    monkeypatch.setattr(demo, "CHUNK_SCENES", 2)  # several parts from a few scenes
+    source = SyntheticSource(5, seed=0)
+    lazy = demo._vectorized(source, source.keys(), tmp_path / "cache")
+    memory = source_store(source, demo.DEMO_VECTORIZE, "5 scenes")
+    assert lazy.lazy and len(list((tmp_path / "cache").glob("part-*.npz"))) == 3 and len(lazy) == len(memory)
+    order = np.random.default_rng(0).permutation(len(lazy))
+    a, b = lazy.batch(order), memory.batch(order)
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        assert torch.equal(x, y) if isinstance(x, torch.Tensor) else x == y, f.name
+    _tiny(tmp_path / "demo")
+    saved = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    assert saved["machine"]["peak_rss_mb"] > 0
+    assert "Memory: peak resident set" in (tmp_path / "demo" / "results.md").read_text()
+    assert not list((tmp_path / "demo").glob(".samples-*"))  # the temporary cache is gone

@@ -17,6 +17,7 @@ pytest.importorskip("onnxruntime", reason="the onnx extra is not installed: pip 
 import onnx
 
 from vectornet import export
+from vectornet.cpu import torch_threads
 from vectornet.data.sample import Batch
 from vectornet.errors import CheckpointError, MissingExtraError
 from vectornet.export import (
@@ -119,6 +120,21 @@ def test_graph_interface_and_metadata(exported: tuple[VectorNet, Any]) -> None:
     assert runtime.config == model.config
     _, state = load_runtime(runtime.path, "onnxruntime")
     assert state["model_config"] == model.config.to_dict() and "data_protocol" not in state
+
+
+def test_onnx_runtime_follows_torch_threads_or_a_fixed_count(exported: tuple[VectorNet, Any]) -> None:
+    model, runtime = exported
+    batch = example_batch(model.config)
+    with torch_threads(1):
+        one, one_session = runtime(batch), runtime.session
+    with torch_threads(2):
+        two, two_session = runtime(batch), runtime.session
+    assert one_session.get_session_options().intra_op_num_threads == 1
+    assert two_session.get_session_options().intra_op_num_threads == 2
+    torch.testing.assert_close(one.trajectories, two.trajectories)
+    fixed = OnnxRuntimeModel(runtime.path, threads=3)
+    with torch_threads(1):
+        assert fixed.session.get_session_options().intra_op_num_threads == 3
 
 
 def test_node_completion_is_not_exported(exported: tuple[VectorNet, Any]) -> None:

@@ -213,3 +213,19 @@ def test_mismatched_horizon_is_a_clear_error() -> None:
     pred = prediction(torch.zeros(1, 1, 30, 2), torch.zeros(1, 1, 30))
     with pytest.raises(ValueError, match="predicts 30 future steps but the data has 60"):
         trajectory_loss(pred, torch.zeros(1, 60, 2), torch.ones(1, 60, dtype=torch.bool))
+
+
+@pytest.mark.parametrize("nll", ["gaussian", "laplace"])
+def test_the_loss_of_a_bfloat16_prediction_is_computed_in_float32(nll: str) -> None:
+    torch.manual_seed(0)
+    outputs = (3.0 * torch.randn(4, 3, 5, 2), torch.randn(4, 3, 5), torch.randn(4, 3))
+    low = prediction(*(t.bfloat16() for t in outputs))
+    low.node_pred, low.node_target = torch.randn(6, 8).bfloat16(), torch.randn(6, 8).bfloat16()
+    high = prediction(*(t.bfloat16().float() for t in outputs))
+    high.node_pred, high.node_target = low.node_pred.float(), low.node_target.float()
+    future, valid = 3.0 * torch.randn(4, 5, 2), torch.ones(4, 5, dtype=torch.bool)
+    traj = trajectory_loss(low, future, valid, nll=nll)
+    assert traj.dtype == node_loss(low).dtype == torch.float32
+    # The same values upcast first: the NLL's exp(-log_scale) is not taken in bfloat16.
+    assert torch.equal(traj, trajectory_loss(high, future, valid, nll=nll))
+    assert torch.equal(node_loss(low), node_loss(high))

@@ -19,7 +19,10 @@ import logging
 import math
 import os
 import platform
+import sys
+import tempfile
 import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Final
@@ -28,13 +31,14 @@ import numpy as np
 import torch
 
 from vectornet.train.config import DataConfig, RunConfig, TrainConfig
-from vectornet.train.data import source_store
+from vectornet.train.data import vectorize_source
 from vectornet.train.evaluate import (
     CONSTANT_VELOCITY,
     evaluate_constant_velocity,
     evaluate_model,
     format_table,
     headline_metrics,
+    iter_batches,
     write_metrics,
 )
 from vectornet.vectorize.config import VectorizeConfig
@@ -47,28 +51,49 @@ DEFAULT_EPOCHS: Final = 3
 DEFAULT_THREADS: Final = 1
 VAL_FRACTION: Final = 0.1
 PICTURES: Final = 6
-# Crops smaller than the 65 m default and a coarser map keep ~2,000 vectors per target down to a few
-# hundred, so thousands of targets train for several epochs in minutes on two CPU cores; 3 s of
-# driving at the synthetic speed cap (15 m/s) stays within the map crop.
+# Crops smaller than the 65 m default and a coarser map cut ~2,300 vectors per target to ~850, so
+# thousands of targets train for several epochs in minutes on two CPU cores; 3 s of driving at the
+# synthetic speed cap (15 m/s) stays within the map crop.
 DEMO_VECTORIZE: Final = VectorizeConfig(
     targets="all", map_radius_m=40.0, agent_radius_m=30.0, map_resample_m=4.0
 )
 MAX_VAL_SCENES: Final = 100
+# Scenes vectorized at once (about 700 targets, 60 MB), and targets evaluated at once.
+CHUNK_SCENES: Final = 64
+EVAL_BATCH: Final = 256
 logger = logging.getLogger(__name__)
 
 
-def _vectorized(source: Any, keys: list[str]) -> Any:
-    return source_store(source, DEMO_VECTORIZE, f"{len(keys)} synthetic scenes", keys)
+def _vectorized(source: Any, keys: list[str], folder: Path) -> Any:
+    """The samples of the scenes ``keys``, written to part files in ``folder`` a chunk at a time, loaded lazily.
+
+    Memory then holds one chunk's samples and every target's small columns, not the whole set: in memory
+    the default run's 2.6 GB of vectors (about 850 a target) made the demo peak at 5.8 GB.
+    """
+    from vectornet.data.cache import SampleStore
+
+    skipped: Counter[str] = Counter()
+    for chunk, start in enumerate(range(0, len(keys), CHUNK_SCENES)):
+        samples, chunk_skipped, protocol = vectorize_source(source, DEMO_VECTORIZE, keys[start : start + CHUNK_SCENES])
+        skipped.update(chunk_skipped)
+        SampleStore.from_samples(samples, protocol).save(folder / f"part-{chunk:06d}.npz")
+    if skipped:
+        logger.info("%d synthetic scenes skipped: %s", len(keys), dict(skipped))
+    store = SampleStore.load(folder)
+    if not len(store):
+        raise ValueError(f"no usable samples in {len(keys)} synthetic scenes: {dict(skipped)}")
+    return store
 
 
 def _interesting(store: Any, count: int) -> np.ndarray:
     """Test targets where constant velocity errs most (turns, stops), one per scenario: the informative pictures."""
     from vectornet.baselines.constant_velocity import constant_velocity
 
-    batch = store.batch(np.arange(len(store), dtype=np.int64))
-    cv = constant_velocity(batch.history, batch.history_valid, int(batch.future.shape[1]))
-    error = torch.linalg.norm(cv[:, -1] - batch.future[:, -1], dim=-1).numpy()
-    order = np.argsort(-error, kind="stable")
+    errors = []
+    for batch in iter_batches(store, EVAL_BATCH):
+        cv = constant_velocity(batch.history, batch.history_valid, int(batch.future.shape[1]))
+        errors.append(torch.linalg.norm(cv[:, -1] - batch.future[:, -1], dim=-1).numpy())
+    order = np.argsort(-np.concatenate(errors), kind="stable")
     _, first = np.unique(np.asarray(store.scenario_ids)[order], return_index=True)
     return order[np.sort(first)][:count]
 
@@ -82,6 +107,16 @@ def _torch_threads(threads: int) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def _peak_rss_mb() -> float | None:
+    """The process's peak resident memory so far in MiB, or None where the platform does not report it (Windows)."""
+    try:
+        import resource
+    except ImportError:
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes on macOS, KiB elsewhere
 
 
 def _load_average() -> float | None:
@@ -140,9 +175,10 @@ def run_demo(
     from vectornet.train.trainer import BEST, LAST, train
     from vectornet.viz.plot import plot_store_predictions
 
-    with _torch_threads(threads):
-        out = Path(output)
-        out.mkdir(parents=True, exist_ok=True)
+    out = Path(output)
+    out.mkdir(parents=True, exist_ok=True)
+    # The vectorized samples live in part files for the run only; a cache would be 2.6 GB of the output.
+    with _torch_threads(threads), tempfile.TemporaryDirectory(prefix=".samples-", dir=out) as samples_dir:
         load_start, cpus = _load_average(), os.cpu_count() or 1
         if load_start is not None and load_start > cpus:
             logger.info("the machine is busy (load average %.1f on %d CPUs): same numbers, only slower",
@@ -154,10 +190,11 @@ def run_demo(
         # Test and validation scenes come first, so runs with other --scenes are scored on the same test scenes.
         source = SyntheticSource(test_scenes + val_scenes + scenes, seed=seed)
         keys = source.keys()
-        test_store = _vectorized(source, keys[:test_scenes])
-        val_store = _vectorized(source, keys[test_scenes : test_scenes + val_scenes])
+        cached = Path(samples_dir)
+        test_store = _vectorized(source, keys[:test_scenes], cached / "test")
+        val_store = _vectorized(source, keys[test_scenes : test_scenes + val_scenes], cached / "val")
         train_keys = keys[test_scenes + val_scenes :]
-        train_store = _vectorized(source, train_keys)
+        train_store = _vectorized(source, train_keys, cached / "train")
         timings["generate_s"] = time.perf_counter() - t0
         logger.info("synthetic scenes: %d train (%d targets), %d val (%d), %d test (%d) in %.0f s", len(train_keys),
                     len(train_store), val_scenes, len(val_store), test_scenes, len(test_store), timings["generate_s"])
@@ -209,7 +246,8 @@ def run_demo(
             # Validation and checkpoints included: what a step costs in this run, on this machine, at this load.
             "step_s": timings["train_s"] / steps,
             "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": threads, "cpus": cpus,
-                        "load_average": {"start": load_start, "end": _load_average()}},
+                        "load_average": {"start": load_start, "end": _load_average()},
+                        "peak_rss_mb": _peak_rss_mb()},
         }
         _write_atomic(out / "metrics.json", json.dumps(summary, indent=2) + "\n")
         _write_results(out / "results.md", summary, table, picture_paths)
@@ -246,6 +284,10 @@ def _write_results(path: Path, summary: dict[str, Any], table: str, pictures: li
         f"included) on {m['threads']} torch thread(s), {m['cpus']} CPUs, load average (1 min) {load} at the "
         "start and the end. The numbers depend on the seed, the scenes, the epochs and the thread count, not "
         "on the load: a busy machine gives the same table, later.",
+        "",
+        "Memory: " + ("not reported on this platform." if m["peak_rss_mb"] is None else
+                     f"peak resident set {m['peak_rss_mb']:,.0f} MiB (the samples are read from part files per "
+                     "batch, not held in memory)."),
         "",
         "Pictures (test targets where constant velocity errs most; left: lanes grey, other agents green, history "
         "black, ground truth pink, prediction blue with its predicted scale; right: the target's global attention, "

@@ -242,7 +242,9 @@ class OnnxRuntimeModel(nn.Module):
     Args:
         path: the ``.onnx`` file (:func:`export_onnx`).
         device: ``cpu``, or ``cuda`` where onnxruntime-gpu provides CUDA.
-        threads: ONNX Runtime's intra-op threads (default: torch's, ``torch.get_num_threads()``).
+        threads: ONNX Runtime's intra-op threads; None follows torch's count at each call
+            (``torch.get_num_threads()``, which :func:`vectornet.cpu.threads_for` sets per batch), with one
+            session per count.
 
     Raises:
         MissingExtraError: when onnxruntime is not installed.
@@ -260,15 +262,14 @@ class OnnxRuntimeModel(nn.Module):
                 raise ValueError("--runtime onnxruntime on cuda needs onnxruntime-gpu (this onnxruntime has "
                                  f"{ort.get_available_providers()})")
             providers.insert(0, "CUDAExecutionProvider")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads if threads is not None else torch.get_num_threads()
-        options.inter_op_num_threads = 1
-        options.log_severity_level = 3
+        self.threads = threads
+        self._ort, self._providers = ort, providers
+        self._sessions: dict[int, Any] = {}
         try:
-            self.session = ort.InferenceSession(str(self.path), sess_options=options, providers=providers)
+            session = self.session
         except Exception as exc:  # onnxruntime reports a bad file as several exception types
             raise CheckpointError(f"ONNX file {self.path}: cannot be loaded: {str(exc).splitlines()[0]}") from None
-        meta = self.session.get_modelmeta().custom_metadata_map
+        meta = session.get_modelmeta().custom_metadata_map
         if meta.get(META_FORMAT) != ONNX_FORMAT:
             raise CheckpointError(f"ONNX file {self.path}: not a vectornet export (metadata {META_FORMAT} is "
                                   f"{meta.get(META_FORMAT)!r}, expected {ONNX_FORMAT!r})")
@@ -291,6 +292,19 @@ class OnnxRuntimeModel(nn.Module):
             torch.from_numpy(out) for out in self.session.run(list(OUTPUTS), feed)
         )
         return Prediction(trajectories, log_scale, mode_logits, attention, None, None)
+
+    @property
+    def session(self) -> Any:
+        """The ONNX Runtime session with the current intra-op thread count (made on first use)."""
+        threads = self.threads if self.threads is not None else torch.get_num_threads()
+        if threads not in self._sessions:
+            options = self._ort.SessionOptions()
+            options.intra_op_num_threads = threads
+            options.inter_op_num_threads = 1
+            options.log_severity_level = 3
+            self._sessions[threads] = self._ort.InferenceSession(str(self.path), sess_options=options,
+                                                                 providers=self._providers)
+        return self._sessions[threads]
 
 
 # What load_runtime gives: both are called as ``model(batch) -> Prediction`` and carry their ``config``.

@@ -13,6 +13,9 @@ exactly the paper's loss (the cross-entropy of a single logit is 0).
 
 ``L_node`` is the Huber loss (δ = 1) between the recovered and the original features of the masked polylines,
 averaged over their elements; it is 0 when nothing is masked.
+
+Both are computed in float32 whatever the prediction's dtype: under bfloat16 autocast (``train.precision=bf16``)
+the NLL's ``exp(-log_scale)`` in bfloat16 would be up to 0.4 % off, and so would every step's weight in the loss.
 """
 
 from __future__ import annotations
@@ -98,18 +101,19 @@ def trajectory_loss(
     if pred.trajectories.shape[2] != future.shape[1]:
         raise ValueError(f"the model predicts {pred.trajectories.shape[2]} future steps but the data has "
                          f"{future.shape[1]}: model.future_steps must match the data's future")
-    valid = future_valid.to(pred.trajectories.dtype)  # [B, T]
+    trajectories = pred.trajectories.float()
+    valid = future_valid.to(trajectories.dtype)  # [B, T]
     steps = valid.sum()
     rows = torch.arange(future.shape[0], device=future.device)
-    best = winning_mode(pred.trajectories, future, future_valid)
-    log_scale = pred.log_scale[rows, best]
-    per_step = TRAJECTORY_NLLS[nll](pred.trajectories[rows, best], log_scale, future)  # [B, T]
+    best = winning_mode(trajectories, future, future_valid)
+    log_scale = pred.log_scale[rows, best].float()
+    per_step = TRAJECTORY_NLLS[nll](trajectories[rows, best], log_scale, future)  # [B, T]
     if nll_beta:
         per_step = per_step * torch.exp(_BETA_SCALE_POWER[nll] * nll_beta * log_scale.detach())
     loss = (per_step * valid).sum() / steps.clamp(min=1.0)
     if pred.mode_logits.shape[1] > 1:
         has_future = future_valid.any(1)
-        cross_entropy = F.cross_entropy(pred.mode_logits, best, reduction="none")
+        cross_entropy = F.cross_entropy(pred.mode_logits.float(), best, reduction="none")
         loss = loss + (cross_entropy * has_future).sum() / has_future.sum().clamp(min=1)
     return loss
 
@@ -117,8 +121,8 @@ def trajectory_loss(
 def node_loss(pred: Prediction) -> torch.Tensor:
     """``L_node``: Huber loss of the recovered masked features; 0 without node completion or masked nodes."""
     if pred.node_pred is None or pred.node_target is None or pred.node_pred.numel() == 0:
-        return pred.trajectories.new_zeros(())
-    return F.huber_loss(pred.node_pred, pred.node_target, delta=1.0)
+        return pred.trajectories.new_zeros((), dtype=torch.float32)
+    return F.huber_loss(pred.node_pred.float(), pred.node_target.float(), delta=1.0)
 
 
 def vectornet_loss(

@@ -38,6 +38,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from vectornet.cpu import BusyCores
 from vectornet.data.cache import SampleStore
 from vectornet.data.protocol import DataProtocol, check_store
 from vectornet.data.sample import Batch, Sample, collate
@@ -46,8 +47,8 @@ from vectornet.data.source import ScenarioSource, load_all
 from vectornet.errors import ScenarioError
 from vectornet.train.checkpoint import checkpoint_protocol
 from vectornet.train.evaluate import (
-    PRECISIONS,
     PREDICTION_SCHEMA,
+    check_precision,
     iter_batches,
     map_frame_outputs,
     prediction_table,
@@ -110,6 +111,10 @@ def _forecast(scenario_id: str, track_id: str, trajectories: F64, probabilities:
 class Predictor:
     """A VectorNet in eval mode and the way to vectorize its input (module docstring).
 
+    On the CPU each batch runs on the threads :func:`vectornet.cpu.threads_for` picks: one for a small batch (a
+    single scenario), so that a busy machine does not stall it, and for a large one torch's thread count less
+    the cores that other processes keep busy.
+
     Args:
         model: the model (a :class:`~vectornet.model.vectornet.VectorNet`, or the
             :class:`~vectornet.export.OnnxRuntimeModel` of an exported one).
@@ -137,8 +142,7 @@ class Predictor:
             raise ValueError(f"targets must be one of {list(TARGET_MODES)}, got {targets!r}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+        check_precision(precision)
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.protocol = protocol
@@ -152,6 +156,8 @@ class Predictor:
                     # A forecast needs only the history: targets without an observed future are kept.
                     "require_full_future": False, "target_full_window": False}
         self.vectorize_config = VectorizeConfig.from_dict(settings)
+        # Kept across calls, so that predicting one scenario at a time still sees the machine's recent load.
+        self._busy = BusyCores()
 
     @classmethod
     def from_checkpoint(
@@ -229,7 +235,8 @@ class Predictor:
 
     def iter_predictions(self, data: PredictorInput, *, name: str = STORE_NAME) -> Iterator[tuple[Batch, Any]]:
         """(CPU batch, CPU float32 :class:`~vectornet.model.vectornet.Prediction`) pairs, target frame."""
-        return run_model(self.model, self._batches(data, name), device=self.device, precision=self.precision)
+        return run_model(self.model, self._batches(data, name), device=self.device, precision=self.precision,
+                         busy=self._busy)
 
     # Input.
 

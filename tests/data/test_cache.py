@@ -1,12 +1,17 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
+import multiprocessing
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from vectornet.data import cache as cache_module
 from vectornet.data.cache import SampleStore
 from vectornet.data.sample import Batch, Sample, collate
 from vectornet.vectorize.features import NUM_FEATURES
@@ -119,3 +124,157 @@ def test_errors(tmp_path: Path, samples: list[Sample]) -> None:
     bad.write_bytes(b"not a zip")
     with pytest.raises(ValueError, match=r"part-000000\.npz"):
         SampleStore.load(tmp_path)
+
+
+def _parts(tmp_path: Path, samples: list[Sample], cuts: tuple[int, ...] = (0, 4, 4, 7, 9)) -> Path:
+    """``samples`` saved as consecutive part files (an empty one included when two cuts are equal)."""
+    store = SampleStore.from_samples(samples)
+    for chunk, (a, b) in enumerate(itertools.pairwise(cuts)):
+        store.subset(np.arange(a, b)).save(tmp_path / f"part-{chunk:06d}.npz")
+    return tmp_path
+
+
+ORDERS = [[0, 1, 2, 3, 4, 5, 6, 7, 8], [8, 3, 3, 0, 5], [4], [6, 7, 8, 0, 1], [2, 1, 0, 8, 7, 6, 5, 4, 3]]
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_a_lazy_store_batches_as_the_eager_one(tmp_path: Path, samples: list[Sample], order: list[int]) -> None:
+    cache = _parts(tmp_path, samples)
+    lazy, eager = SampleStore.load(cache), SampleStore.load(cache, lazy=False)
+    assert lazy.lazy and not eager.lazy and len(lazy) == len(eager) == 9
+    _assert_batch_equal(lazy.batch(order), eager.batch(order))
+    _assert_batch_equal(lazy.batch(order), collate([samples[i] for i in order]))
+    for i in order:
+        _assert_sample_equal(lazy[i], samples[i])
+    np.testing.assert_array_equal(lazy.num_vectors, [s.num_vectors for s in samples])
+    np.testing.assert_array_equal(lazy.num_polylines, [s.num_polylines for s in samples])
+
+
+def test_lazy_subsets_concatenations_and_saves(tmp_path: Path, samples: list[Sample]) -> None:
+    lazy = SampleStore.load(_parts(tmp_path / "a", samples))
+    memory = SampleStore.from_samples(samples[:3])
+    both = SampleStore.concatenate([lazy.subset([7, 2]), memory, lazy])
+    assert both.lazy and len(both) == 2 + 3 + 9
+    expected = [samples[i] for i in (7, 2, 0, 1, 2, *range(9))]
+    order = [13, 0, 3, 1, 6, 2, 4]
+    _assert_batch_equal(both.batch(order), collate([expected[i] for i in order]))
+    both.save(tmp_path / "b" / "part-000000.npz")  # a lazy store's save reads every row
+    again = SampleStore.load(tmp_path / "b")
+    _assert_batch_equal(again.batch(np.arange(14)), collate(expected))
+
+
+def test_a_compressed_part_is_loaded_into_memory(tmp_path: Path, samples: list[Sample]) -> None:
+    cache = _parts(tmp_path, samples, (0, 5, 9))
+    with np.load(cache / "part-000001.npz", allow_pickle=False) as z:
+        arrays = {name: z[name] for name in z.files}
+    np.savez_compressed(cache / "part-000001.npz", **arrays)
+    store = SampleStore.load(cache)
+    assert store.lazy  # the first part still is
+    assert not SampleStore.load_file(cache / "part-000001.npz").lazy
+    _assert_batch_equal(store.batch([8, 0, 6, 1]), collate([samples[i] for i in (8, 0, 6, 1)]))
+
+
+def test_lazy_reads_are_exactly_the_batch_rows(
+    tmp_path: Path, samples: list[Sample], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store = SampleStore.load(_parts(tmp_path, samples))
+    reads: list[int] = []
+    pread = cache_module._pread_into
+
+    def counted(fd: int, buf: np.ndarray, position: int) -> int:
+        reads.append(buf.size)
+        return pread(fd, buf, position)
+
+    monkeypatch.setattr(cache_module, "_pread_into", counted)
+    store.batch([5, 1])
+    assert sum(reads) == row_bytes(samples[5]) + row_bytes(samples[1])
+    reads.clear()
+    store.batch(np.arange(9))  # in order: one read per column and non-empty part
+    assert len(reads) == 4 * 3 and sum(reads) == sum(row_bytes(s) for s in samples)
+
+
+def test_short_reads_are_resumed_and_a_missing_tail_is_an_error(
+    tmp_path: Path, samples: list[Sample], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store = SampleStore.load(_parts(tmp_path, samples))
+    pread = cache_module._pread_into
+    monkeypatch.setattr(cache_module, "_pread_into", lambda fd, buf, position: pread(fd, buf[:7], position))
+    _assert_batch_equal(store.batch([3, 8]), collate([samples[3], samples[8]]))
+    monkeypatch.setattr(cache_module, "_pread_into", lambda fd, buf, position: 0)
+    with pytest.raises(ValueError, match=r"part-000000\.npz: sample store part truncated"):
+        store.batch([0])
+
+
+def test_reads_without_preadv(tmp_path: Path, samples: list[Sample], monkeypatch: pytest.MonkeyPatch) -> None:
+    store = SampleStore.load(_parts(tmp_path, samples))
+    monkeypatch.delattr(os, "preadv", raising=False)
+    _assert_batch_equal(store.batch([8, 2, 4]), collate([samples[i] for i in (8, 2, 4)]))
+
+
+def test_a_part_rewritten_after_loading_is_refused(tmp_path: Path, samples: list[Sample]) -> None:
+    cache = _parts(tmp_path, samples)
+    store = SampleStore.load(cache)
+    SampleStore.from_samples(samples[:2]).save(cache / "part-000000.npz")
+    with pytest.raises(ValueError, match=r"part-000000\.npz: sample store part changed since it was loaded"):
+        store.batch([0])
+    _assert_batch_equal(store.batch([5]), collate([samples[5]]))  # the other parts still read
+
+
+def test_lazy_reads_from_threads_and_a_forked_process(tmp_path: Path, samples: list[Sample]) -> None:
+    store = SampleStore.load(_parts(tmp_path, samples))
+    orders = [np.random.default_rng(k).integers(0, 9, 6) for k in range(32)]
+    with ThreadPoolExecutor(4) as pool:
+        batches = list(pool.map(store.batch, orders))
+    for order, batch in zip(orders, batches, strict=True):
+        _assert_batch_equal(batch, collate([samples[i] for i in order]))
+    if "fork" not in multiprocessing.get_all_start_methods():
+        pytest.skip("no fork on this platform")
+    global _FORKED
+    _FORKED = store
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        sums = pool.map(_vector_sum, orders[:4])
+    assert sums == [_vector_sum(order) for order in orders[:4]]
+
+
+_FORKED: SampleStore | None = None
+
+
+def _vector_sum(order: np.ndarray) -> float:
+    assert _FORKED is not None
+    return float(_FORKED.batch(order).vectors.double().sum())
+
+
+def row_bytes(s: Sample) -> int:
+    """Bytes of one sample's ragged rows in a part file."""
+    return s.num_vectors * (NUM_FEATURES * 4 + 8) + s.num_polylines * (8 + 2 * 4)
+
+
+def test_a_real_cache_loads_lazily_with_the_eager_batches(shared_data: Path, tmp_path: Path) -> None:
+    from vectornet.data.preprocess import preprocess
+    from vectornet.vectorize.config import VectorizeConfig
+
+    src = shared_data / "argoverse1" / "val"
+    if not src.is_dir():
+        pytest.skip(f"no Argoverse 1 val tables at {src}")
+    preprocess("tables", src, tmp_path, config=VectorizeConfig(), chunk_size=64, progress=False)
+    lazy, eager = SampleStore.load(tmp_path), SampleStore.load(tmp_path, lazy=False)
+    assert lazy.lazy and len(lazy) == len(eager) > 64 * 4
+    rng = np.random.default_rng(0)
+    for order in [rng.permutation(len(lazy))[:64] for _ in range(5)] + [np.arange(len(lazy))]:
+        _assert_batch_equal(lazy.batch(order), eager.batch(order))
+
+
+def test_saving_a_store_built_from_samples_gathers_nothing(samples: list[Sample]) -> None:
+    store = SampleStore.from_samples(samples)
+    assert store._flat().vectors is store._segments[0].columns["vectors"]  # type: ignore[union-attr]
+    sub = store.subset([2, 0])
+    np.testing.assert_array_equal(sub._flat().vectors, np.concatenate([samples[2].vectors, samples[0].vectors]))
+
+
+def test_without_positioned_reads_a_cache_loads_into_memory(
+    tmp_path: Path, samples: list[Sample], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(cache_module, "LAZY_READS", False)  # as on Windows
+    store = SampleStore.load(_parts(tmp_path, samples))
+    assert not store.lazy
+    _assert_batch_equal(store.batch([7, 0]), collate([samples[7], samples[0]]))

@@ -115,3 +115,25 @@ def test_a_results_files_notice_is_a_banner(report_dir: Path, tmp_path: Path) ->
     text = render_report(results, tmp_path / "doc.md", ["synthetic"], command="x")
     banner = text.split("## How the numbers were produced", 1)[0]
     assert "ablations:** measured on a broken map: void." in banner
+
+
+def test_report_has_the_k6_table_when_its_results_exist(report_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    results = tmp_path / "results"
+    shutil.copytree(report_dir / "results", results)
+    assert "## K=6" not in render_report(results, tmp_path / "doc.md", ["synthetic"], command="x")
+    run = {"seed": 3, "checkpoint": "last.pt", "checkpoint_epoch": 25,
+           "metrics": {"minADE@6": 0.95, "minFDE@6": 1.68, "MR@6": 0.22, "brier-minFDE@6": 2.31, "DE@3s": 4.44}}
+    k6 = {"groups": {"k6": {"runs": [run]}}, "provenance": {"commands": ["vectornet train --config k6.yaml"]},
+          "baselines": {"methods": {"Constant Velocity": {"ADE": 2.37, "DE@3s": 5.37}}, "note": "cv has one mode"},
+          "published": {"methods": {"HiVT-64": {"minADE@6": 0.69, "minFDE@6": 1.03, "MR@6": 0.10}},
+                        "note": "205,942 sequences", "source": "HiVT README"}}
+    (results / "synthetic-val-vectornet-k6.json").write_text(json.dumps(k6))
+    text = render_report(results, tmp_path / "doc.md", ["synthetic"], command="x")
+    section = text.split("## K=6: multi-modal forecasting", 1)[1].split("## Table 1", 1)[0]
+    assert "| VectorNet, six modes (k6, seed 3, last.pt of epoch 25) | 0.950 | 1.680 | 0.220 | 2.310 | 4.440 | ours |" \
+        in section
+    assert "| Constant Velocity | 2.370 | 5.370 | — | — | 5.370 | ours |" in section
+    assert "| HiVT-64 (published) | 0.690 | 1.030 | 0.100 | — | — | full data |" in section
+    assert "`vectornet train --config k6.yaml`" in section and "205,942 sequences" in section

@@ -31,3 +31,16 @@ def test_positions_are_cumulative_offsets_from_origin() -> None:
 def test_single_mode_logit_is_zero() -> None:
     _, _, logits = TrajectoryDecoder(8, future_steps=3)(torch.randn(2, 8))
     assert torch.equal(logits, torch.zeros(2, 1))
+
+
+def test_under_bf16_autocast_the_steps_are_summed_in_float32() -> None:
+    torch.manual_seed(0)
+    decoder = TrajectoryDecoder(8, hidden=8, future_steps=30, modes=2)
+    features = torch.randn(3, 8)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        raw = decoder.mlp(features)
+        positions, log_scale, logits = decoder(features)
+    assert raw.dtype == torch.bfloat16
+    assert positions.dtype == log_scale.dtype == logits.dtype == torch.float32
+    steps = raw.float()[:, : 2 * 30 * 3].view(3, 2, 30, 3)
+    assert torch.equal(positions, torch.cumsum(steps[..., :2], dim=2))

@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from vectornet.data.sample import Batch
-from vectornet.model.subgraph import PolylineSubgraph, max_pool
+from vectornet.model.subgraph import PolylineSubgraph, relu_max_pool
 from vectornet.vectorize.features import NUM_FEATURES
 
 
@@ -34,15 +34,53 @@ def test_shapes_and_matches_literal_equations(make_batch: Callable[..., Batch]) 
 
 
 @pytest.mark.parametrize("grad", [False, True])
-def test_max_pool_ignores_other_polylines_and_padding(grad: bool) -> None:
-    features = torch.tensor([[1.0, -5.0], [-2.0, -1.0], [3.0, -7.0]], requires_grad=grad)
-    # Unsorted on purpose: pooling must not rely on the batch order.
-    pooled = max_pool(features, torch.tensor([0, 1, 0]), 3)
-    torch.testing.assert_close(pooled, torch.tensor([[3.0, -5.0], [-2.0, -1.0], [0.0, 0.0]]))
+def test_relu_max_pool_ignores_other_polylines_and_empty_ones(grad: bool) -> None:
+    x = torch.tensor([[1.0, -5.0], [-2.0, -1.0], [3.0, -7.0]], requires_grad=grad)
+    # Unsorted on purpose: pooling must not rely on the batch order. Polyline 2 has no vectors.
+    out, pooled = relu_max_pool(x.clone() if grad else x, torch.tensor([0, 1, 0]), 3)
+    torch.testing.assert_close(out, torch.tensor([[1.0, 0.0], [0.0, 0.0], [3.0, 0.0]]))
+    torch.testing.assert_close(pooled, torch.tensor([[3.0, 0.0], [0.0, 0.0], [0.0, 0.0]]))
     if grad:
         pooled.sum().backward()
-        assert features.grad is not None
-        torch.testing.assert_close(features.grad, torch.tensor([[0.0, 1.0], [1.0, 1.0], [1.0, 0.0]]))
+        assert x.grad is not None
+        torch.testing.assert_close(x.grad, torch.tensor([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]]))
+
+
+@pytest.mark.parametrize("uses", ["pool", "nodes", "both"])
+def test_relu_max_pool_gradient_matches_relu_then_amax(uses: str) -> None:
+    """The fused backward equals autograd's through relu then amax (no ties among positive values)."""
+    generator = torch.Generator().manual_seed(0)
+    x = torch.randn(40, 8, generator=generator, dtype=torch.float64)
+    vector_polyline = torch.sort(torch.randint(0, 6, (40,), generator=generator)).values
+    pool_weights = torch.randn(7, 8, generator=generator, dtype=torch.float64)
+    node_weights = torch.randn(40, 8, generator=generator, dtype=torch.float64)
+
+    def loss(out: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
+        pool_term, node_term = (pooled * pool_weights).sum(), (out * node_weights).sum()
+        return {"pool": pool_term, "nodes": node_term, "both": pool_term + node_term}[uses]
+
+    ours_x = x.clone().requires_grad_()
+    out, pooled = relu_max_pool(ours_x * 1.0, vector_polyline, 7)
+    loss(out, pooled).backward()
+
+    ref_x = x.clone().requires_grad_()
+    ref_out = torch.relu(ref_x)
+    index = vector_polyline[:, None].expand(-1, 8)
+    reference = torch.zeros(7, 8, dtype=torch.float64).scatter_reduce(0, index, ref_out, "amax", include_self=False)
+    loss(ref_out, reference).backward()
+    torch.testing.assert_close(pooled, reference)
+    assert ours_x.grad is not None and ref_x.grad is not None
+    torch.testing.assert_close(ours_x.grad, ref_x.grad, rtol=0, atol=0)
+
+
+def test_inference_path_equals_autograd_path(make_batch: Callable[..., Batch]) -> None:
+    torch.manual_seed(0)
+    batch = make_batch(5)
+    model = PolylineSubgraph(NUM_FEATURES, hidden=16)
+    with_grad = model(batch.vectors, batch.vector_polyline, batch.num_polylines)
+    with torch.inference_mode():
+        without = model(batch.vectors, batch.vector_polyline, batch.num_polylines)
+    torch.testing.assert_close(without, with_grad.detach(), rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("extreme", [1e6, -1e6])
@@ -97,18 +135,3 @@ def test_gradients_flow_to_every_parameter(make_batch: Callable[..., Batch]) -> 
 def test_rejects_zero_layers() -> None:
     with pytest.raises(ValueError, match="at least one layer"):
         PolylineSubgraph(NUM_FEATURES, num_layers=0)
-
-
-def test_max_pool_gradient_matches_torch_amax_without_ties() -> None:
-    generator = torch.Generator().manual_seed(0)
-    nodes = torch.rand(40, 8, generator=generator, dtype=torch.float64).requires_grad_()
-    vector_polyline = torch.sort(torch.randint(0, 6, (40,), generator=generator)).values
-    weights = torch.randn(7, 8, generator=generator, dtype=torch.float64)
-    (max_pool(nodes, vector_polyline, 7) * weights).sum().backward()
-    ours = nodes.grad
-    nodes.grad = None
-    index = vector_polyline[:, None].expand(-1, 8)
-    reference = torch.zeros(7, 8, dtype=torch.float64).scatter_reduce(0, index, nodes, "amax", include_self=False)
-    (reference * weights).sum().backward()
-    assert ours is not None and nodes.grad is not None
-    torch.testing.assert_close(ours, nodes.grad)

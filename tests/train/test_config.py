@@ -83,6 +83,7 @@ def test_file_then_set_overrides(tmp_path: Path) -> None:
         (["train.epochs=many"], "train.epochs"),
         (["train.prefetch=3"], "train.prefetch"),
         (["train.traj_nll=cauchy"], "train.traj_nll"),
+        (["train.precision=fp16"], r"train\.precision: expected one of \['fp32', 'bf16'\], got 'fp16'"),
         (["data.train=[]"], "non-empty list"),
         (["data.train=[a, 3]"], r"data\.train"),
         (["train.nll_beta=1.5"], "nll_beta"),
@@ -168,3 +169,10 @@ def test_the_k6_recipes_are_the_argoverse1_recipe_with_six_modes() -> None:
     # The horizon and rate are the training data's: 6 s at 10 Hz for an Argoverse 2 cache.
     fitted = av2.for_data(hz=10.0, future_steps=60, origin="an Argoverse 2 cache").model_config()
     assert (fitted.future_steps, fitted.hz, fitted.modes) == (60, 10.0, 6)
+
+
+def test_precision_is_fp32_unless_set() -> None:
+    assert load_config().train.precision == "fp32"
+    assert load_config(None, ["train.precision=bf16"]).train.precision == "bf16"
+    with pytest.raises(ConfigError, match=r"train\.precision must be one of \['fp32', 'bf16'\], got 'fp16'"):
+        TrainConfig(precision="fp16")  # type: ignore[arg-type]

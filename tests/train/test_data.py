@@ -1,14 +1,17 @@
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+import torch
 
 from vectornet.train.config import DataConfig
-from vectornet.train.data import EpochOrder, build_stores, epoch_permutation
-from vectornet.vectorize.features import NUM_OBJECT_TYPES
+from vectornet.train.data import EpochOrder, build_stores, epoch_permutation, prefetch_batches, rank_steps
+from vectornet.vectorize.features import NUM_FEATURES, NUM_OBJECT_TYPES
 
 
 def _kinds(store: object) -> tuple[int, int]:
@@ -125,3 +128,63 @@ def test_training_caches_of_different_protocols_are_refused(tmp_path: Path) -> N
     message = str(info.value)
     assert "\n" not in message and f"cache {tmp_path / 'av2'} cannot train beside cache {tmp_path / 'av1'}" in message
     assert "history_steps: 20 vs 50; future_steps: 30 vs 60" in message
+
+
+def _cache(store: Any, folder: Path, cuts: tuple[int, ...]) -> Path:
+    """``store`` saved as consecutive part files cut at ``cuts``."""
+    for chunk, (a, b) in enumerate(itertools.pairwise(cuts)):
+        store.subset(np.arange(a, b)).save(folder / f"part-{chunk:06d}.npz")
+    return folder
+
+
+def test_a_rank_reads_only_the_rows_of_its_own_samples(
+    tiny_stores: tuple[Any, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from vectornet.data import cache as cache_module
+    from vectornet.data.cache import SampleStore
+    from vectornet.train.evaluate import iter_batches
+
+    memory = tiny_stores[0]
+    n = len(memory)
+    store = SampleStore.load(_cache(memory, tmp_path, (0, n // 3, 2 * n // 3, n)))
+    assert store.lazy
+    sample_bytes = store.num_vectors * (NUM_FEATURES * 4 + 8) + store.num_polylines * (8 + 2 * 4)
+    read: list[int] = []
+    pread = cache_module._pread_into
+
+    def counted(fd: int, buf: np.ndarray, position: int) -> int:
+        got = pread(fd, buf, position)
+        read.append(got)
+        return got
+
+    monkeypatch.setattr(cache_module, "_pread_into", counted)
+    order = EpochOrder((n,))(seed=0, epoch=1)
+    shares = []
+    for rank in range(2):
+        read.clear()
+        steps = rank_steps(order, 8, rank, 2)
+        for idx, batch in zip(steps, prefetch_batches(store, steps), strict=True):
+            assert torch.equal(batch.vectors, memory.batch(idx).vectors)
+        mine = np.concatenate(steps)
+        assert sum(read) == int(sample_bytes[mine].sum())  # its training samples' rows, each once, nothing else
+        shares.append(set(mine.tolist()))
+        read.clear()
+        val = np.arange(n, dtype=np.int64)[rank::2]  # the trainer's validation slice of this rank
+        for _ in iter_batches(store, 5, val):
+            pass
+        assert sum(read) == int(sample_bytes[val].sum())
+    assert not shares[0] & shares[1]
+
+
+def test_weighted_training_caches_are_read_lazily(tiny_stores: tuple[Any, Any], tmp_path: Path) -> None:
+    from vectornet.data.cache import SampleStore
+
+    first, second = tiny_stores
+    paths = [_cache(first, tmp_path / "a", (0, 5, len(first))), _cache(second, tmp_path / "b", (0, len(second)))]
+    train, _, order = build_stores(DataConfig(train=[str(p) for p in paths], train_weights=[1.0, 2.5]))
+    assert train.lazy and order.sizes == (len(first), len(second))
+    eager = SampleStore.concatenate([SampleStore.load(p, lazy=False) for p in paths])
+    idx = order(seed=0, epoch=0)[:16]
+    a, b = train.batch(idx), eager.batch(idx)
+    assert torch.equal(a.vectors, b.vectors) and torch.equal(a.polyline_id_xy, b.polyline_id_xy)
+    assert a.track_ids == b.track_ids

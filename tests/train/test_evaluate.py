@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import csv
 import json
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ from vectornet.train.evaluate import (
     evaluate_model,
     format_table,
     headline_metrics,
+    precision_autocast,
 )
 from vectornet.train.trainer import LAST, train
 
@@ -65,6 +67,19 @@ def test_bf16_precision_is_close_to_fp32_and_bad_precision_is_rejected(tiny_stor
     assert bf16["DE@3s"] == pytest.approx(fp32["DE@3s"], rel=0.03)
     with pytest.raises(ValueError, match="precision"):
         evaluate_model(model, tiny_stores[1], precision="fp8")
+
+
+def test_precision_autocast_follows_the_run_device_type() -> None:
+    with precision_autocast(torch.device("cpu"), "bf16"):
+        assert torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+    with precision_autocast(torch.device("cpu"), "fp32"):
+        assert not torch.is_autocast_enabled("cpu")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # without a GPU torch disables a CUDA autocast, with a warning
+        cuda = precision_autocast(torch.device("cuda", 0), "bf16")
+    assert (cuda.device, cuda.fast_dtype) == ("cuda", torch.bfloat16)
+    with pytest.raises(ValueError, match=r"precision must be one of \['fp32', 'bf16'\], got 'fp16'"):
+        precision_autocast(torch.device("cpu"), "fp16")
 
 
 def test_constant_velocity_on_the_same_samples(tiny_stores: Stores) -> None:

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -13,7 +14,7 @@ from vectornet.errors import CheckpointError
 from vectornet.train.checkpoint import load_model
 from vectornet.train.config import RunConfig
 from vectornet.train.data import epoch_permutation, rank_steps
-from vectornet.train.trainer import BEST, LAST, METRICS_CSV, TRAINED_WEIGHTS, train
+from vectornet.train.trainer import BEST, LAST, METRICS_CSV, TRAINED_WEIGHTS, selection_metric, train
 
 Stores = tuple[Any, Any]
 MakeConfig = Callable[..., RunConfig]
@@ -103,6 +104,17 @@ def test_run_outputs(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfi
     assert result.best_metric == best["best_metric"]
 
 
+def test_a_six_mode_run_keeps_its_best_minfde6(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
+    assert selection_metric(1) == "DE@3s"
+    assert selection_metric(6) == "minFDE@6"
+    train_store, val_store = tiny_stores
+    train(make_config({"modes": 6}, epochs=3, lr=3e-3), tmp_path, train_store=train_store, val_store=val_store)
+    rows = _csv(tmp_path / METRICS_CSV)
+    best = torch.load(tmp_path / BEST, weights_only=True)
+    assert best["best_metric_name"] == "minFDE@6"
+    assert best["best_metric"] == min(float(r["val_minFDE@6"]) for r in rows)
+
+
 def test_loss_goes_down(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
     train_store, _ = tiny_stores
     result = train(make_config(epochs=4, lr_decay_every=5, lr=3e-3), tmp_path, train_store=train_store)
@@ -148,3 +160,67 @@ def test_train_weights_need_the_caches_they_weigh(tmp_path: Path, tiny_stores: S
     config = replace(config, data=DataConfig(train="some-cache", train_weights=[0.5]))
     with pytest.raises(ValueError, match=r"train_weights weighs the data\.train caches"):
         train(config, tmp_path / "run", train_store=tiny_stores[0], val_store=tiny_stores[1])
+
+
+def test_bf16_training_is_close_to_fp32_and_runs_at_its_precision(
+    tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from vectornet.train.evaluate import evaluate_model, precision_autocast
+
+    train_store, val_store = tiny_stores
+    autocasts: list[tuple[torch.device, str]] = []
+    evaluated: list[str] = []
+    linear_dtypes: set[torch.dtype] = set()
+
+    def autocast_spy(device: torch.device, precision: str) -> torch.autocast:
+        autocasts.append((device, precision))
+        return precision_autocast(device, precision)
+
+    def evaluate_spy(*args: Any, **kwargs: Any) -> Any:
+        evaluated.append(kwargs["precision"])
+        return evaluate_model(*args, **kwargs)
+
+    def record(module: torch.nn.Module, args: Any, output: Any) -> None:
+        if isinstance(module, torch.nn.Linear):
+            linear_dtypes.add(output.dtype)
+
+    monkeypatch.setattr("vectornet.train.trainer.precision_autocast", autocast_spy)
+    monkeypatch.setattr("vectornet.train.trainer.evaluate_model", evaluate_spy)
+    history = {}
+    for precision, matmul_dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        autocasts.clear()
+        linear_dtypes.clear()
+        handle = torch.nn.modules.module.register_module_forward_hook(record)
+        try:
+            # One batch per epoch: the epoch's loss is the first step's, from the same initial weights.
+            config = make_config(epochs=1, batch_size=len(train_store), precision=precision)
+            history[precision] = train(config, tmp_path / precision, train_store=train_store,
+                                       val_store=val_store).history[0]
+        finally:
+            handle.remove()
+        assert linear_dtypes == {matmul_dtype}  # training and validation forwards alike
+        assert autocasts == [(torch.device("cpu"), precision)]  # the run's device, once per training step
+    assert evaluated == ["fp32", "bf16"]
+    fp32, bf16 = history["fp32"], history["bf16"]
+    assert math.isfinite(bf16["train_loss"]) and math.isfinite(bf16["val_DE@3s"])
+    assert bf16["train_loss"] != fp32["train_loss"]
+    assert bf16["train_loss"] == pytest.approx(fp32["train_loss"], rel=0.01)
+    state = torch.load(tmp_path / "bf16" / LAST, weights_only=True)
+    assert state["run_config"]["train"]["precision"] == "bf16"
+    assert all(w.dtype == torch.float32 for w in state["model"].values() if w.is_floating_point())
+
+
+def test_bf16_from_the_command_line_is_kept_on_resume(tmp_path: Path) -> None:
+    from vectornet.cli import main
+
+    from .conftest import SMALL_MODEL
+
+    run = tmp_path / "run"
+    common = ["-q", "train", "--run-dir", str(run), "--device", "cpu", "--set", "train.tensorboard=false",
+              "--set", "train.progress=false"]
+    model = [arg for key, value in SMALL_MODEL.items() for arg in ("--set", f"model.{key}={value}")]
+    assert main([*common, *model, "--set", "train.precision=bf16", "--set", "train.epochs=1",
+                 "--set", "data.synthetic_train=2", "--set", "data.targets=focal"]) == 0
+    assert main([*common, "--resume", "--set", "train.epochs=2"]) == 0
+    state = torch.load(run / LAST, weights_only=True)
+    assert state["epoch"] == 2 and state["run_config"]["train"]["precision"] == "bf16"

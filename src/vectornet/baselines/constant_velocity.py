@@ -17,12 +17,6 @@ VelocityMode = Literal["last", "mean"]
 VELOCITY_MODES: Final[tuple[str, ...]] = ("last", "mean")
 
 
-def _last_valid_index(valid: torch.Tensor) -> torch.Tensor:
-    """Index of the latest True along the last dim; -1 where a row has none."""
-    steps = torch.arange(valid.shape[-1], device=valid.device)
-    return torch.where(valid, steps, torch.full_like(steps, -1)).amax(dim=-1)
-
-
 def constant_velocity(
     history: torch.Tensor,
     history_valid: torch.Tensor,
@@ -62,26 +56,24 @@ def constant_velocity(
         raise ValueError(f"constant_velocity: need hz > 0, window_s > 0, future_steps >= 0 (got {hz}, {window_s}, "
                          f"{future_steps})")
     valid = history_valid.bool()
-    steps = torch.arange(history.shape[1], device=history.device)
-    last = _last_valid_index(valid)  # [B]
+    length = history.shape[1]
+    steps = torch.arange(length, device=history.device)
+    last = torch.where(valid, steps, -1).amax(dim=-1)  # [B] latest valid step, -1 where none
     if mode == "last":
-        first = _last_valid_index(valid & (steps < last[:, None]))
+        first = torch.where(valid & (steps < last[:, None]), steps, -1).amax(dim=-1)
     else:
         window = round(window_s * hz)
-        in_window = valid & (steps >= (last - window)[:, None])
-        first = torch.where(in_window, steps, torch.full_like(steps, history.shape[1])).amin(dim=-1)
+        first = torch.where(valid & (steps >= (last - window)[:, None]), steps, length).amin(dim=-1)
     has_two = (first >= 0) & (last > first)
-    rows = torch.arange(history.shape[0], device=history.device)
-    p_last = history[rows, last.clamp(min=0)] * (last >= 0)[:, None]
-    p_first = history[rows, first.clamp(0, history.shape[1] - 1)]
+    # Both ends in one gather (a batch-1 forward is a sum of small ops like these).
+    ends = torch.stack([first.clamp(0, length - 1), last.clamp(min=0)], dim=1)
+    p_first, p_last = history.gather(1, ends.unsqueeze(-1).expand(-1, -1, 2)).unbind(1)
+    p_last = p_last * (last >= 0)[:, None]
     dt = (last - first).clamp(min=1).to(history.dtype)[:, None]
-    velocity = torch.where(has_two[:, None], (p_last - p_first) / dt, torch.zeros_like(p_last))  # per step
+    velocity = torch.where(has_two[:, None], (p_last - p_first) / dt, 0.0)  # per step
     # Steps ahead of the last valid observation: a missing current step adds its gap.
-    ahead = (history.shape[1] - 1 - last.clamp(min=0))[:, None] + torch.arange(
-        1, future_steps + 1, device=history.device
-    )
+    ahead = (length - 1 - last.clamp(min=0))[:, None] + torch.arange(1, future_steps + 1, device=history.device)
     return p_last[:, None, :] + ahead[..., None].to(history.dtype) * velocity[:, None, :]
-
 
 def constant_velocity_batch(batch: Batch, hz: float = 10.0, window_s: float = 1.0, mode: str = "mean") -> torch.Tensor:
     """:func:`constant_velocity` on a :class:`Batch`, as ``[B, 1, T, 2]`` trajectories (one mode)."""

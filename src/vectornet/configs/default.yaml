@@ -47,6 +47,7 @@ train:
   ema_decay: 0.0        # beyond the paper: evaluate a moving average of the weights (e.g. 0.999); 0: off
   seed: 0
   device: auto
+  precision: fp32        # bf16: forward and loss under bfloat16 autocast (CPU or CUDA); weights stay float32
   prefetch: true
   tensorboard: true
   progress: true

@@ -1,8 +1,17 @@
 """Many vectorized samples in flat numpy arrays, saved as pickle-free ``.npz`` and gathered into batches.
 
-A store keeps every field of every sample concatenated (vectors, polylines, per-sample arrays) with
+A part file keeps every field of its samples concatenated (vectors, polylines, per-sample arrays) with
 per-sample offsets, so :meth:`SampleStore.batch` is a handful of vectorized gathers rather than a
 Python loop over samples: it is the training input pipeline's hot path.
+
+A store loaded from a cache keeps only the small per-sample columns in memory (histories, futures,
+origins, ids and where each sample's rows lie, about 0.5 KB a sample). The big ragged columns (vectors,
+their polyline index, polyline categories and id coordinates, some 90 KB an Argoverse 1 sample) stay in
+the part files, which are uncompressed ``.npz``: a batch reads exactly its samples' rows from them with
+positioned reads (``os.pread``) into fresh arrays, one open file per part and batch. Memory therefore
+does not grow with the dataset, nor over an epoch (a memory map's touched pages would count as the
+process's own until it is unmapped), and every read is safe across threads and forked or spawned
+processes. A compressed member, or a platform without ``os.pread``, loads that part into memory.
 
 A store carries the :class:`~vectornet.data.protocol.DataProtocol` its samples were made under (saved in
 every part file as JSON text, never pickled); a cache from before protocols were recorded takes its
@@ -15,11 +24,13 @@ import json
 import logging
 import os
 import re
+import struct
 import tempfile
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Final
+from typing import Any, BinaryIO, Final, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -42,12 +53,14 @@ _PART_RE: Final = re.compile(r"part-(\d+)\.npz$")
 FORMAT_VERSION: Final = 1
 MANIFEST: Final = "manifest.json"
 _PROTOCOL_KEY: Final = "data_protocol"
+# Positioned reads keep no file offset, so threads and forked processes can share nothing and still read.
+LAZY_READS: Final = hasattr(os, "pread")
 logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class _Arrays:
-    """The flat columns of a store; field names are the ``.npz`` keys."""
+    """The flat columns of a part file; field names are the ``.npz`` keys."""
 
     vectors: F32  # [sum V, F]
     vector_polyline: I64  # [sum V], polyline index within its own sample
@@ -79,6 +92,26 @@ _PER_SAMPLE: Final = (
     "scenario_ids",
     "track_ids",
 )
+# The ragged columns, by the offsets that cut them into samples; only these may stay on disk.
+_VECTOR_COLUMNS: Final = ("vectors", "vector_polyline")
+_POLYLINE_COLUMNS: Final = ("polyline_category", "polyline_id_xy")
+_RAGGED: Final = _VECTOR_COLUMNS + _POLYLINE_COLUMNS
+_DTYPES: Final[dict[str, np.dtype[Any]]] = {
+    "vectors": np.dtype(np.float32),
+    "vector_polyline": np.dtype(np.int64),
+    "polyline_category": np.dtype(np.int64),
+    "polyline_id_xy": np.dtype(np.float32),
+}
+_ROW_SHAPES: Final[dict[str, tuple[int, ...]]] = {
+    "vectors": (NUM_FEATURES,),
+    "vector_polyline": (),
+    "polyline_category": (),
+    "polyline_id_xy": (2,),
+}
+_ROW_BYTES: Final = {c: _DTYPES[c].itemsize * int(np.prod(_ROW_SHAPES[c], dtype=np.int64)) for c in _RAGGED}
+# The zip format's local file header: signature, versions, flags, sizes, then the name and extra lengths.
+_ZIP_LOCAL_HEADER: Final = struct.Struct("<4s2B4HL2L2H")
+_ZIP_LOCAL_MAGIC: Final = b"PK\x03\x04"
 
 
 def _empty_arrays(history_steps: int = 0, future_steps: int = 0) -> _Arrays:
@@ -101,12 +134,170 @@ def _empty_arrays(history_steps: int = 0, future_steps: int = 0) -> _Arrays:
     )
 
 
-def _ragged_rows(offsets: I64, indices: I64) -> tuple[I64, I64]:
-    """Rows of the chosen groups, concatenated in the chosen order, and the groups' sizes."""
-    starts = offsets[indices]
-    counts = offsets[indices + 1] - starts
-    group, within = ragged_arange(counts)
-    return starts[group] + within, counts
+@dataclass(frozen=True)
+class _Index:
+    """Every per-sample column of a store, in memory: where a sample's ragged rows lie, and its small fields."""
+
+    segment: I64  # [N], which segment holds the sample's ragged rows
+    vector_start: I64  # [N], its first vector row in that segment
+    num_vectors: I64  # [N]
+    polyline_start: I64  # [N], its first polyline row in that segment
+    num_polylines: I64  # [N]
+    columns: dict[str, npt.NDArray[Any]]  # the _PER_SAMPLE fields of _Arrays, [N, ...] each
+
+    def __len__(self) -> int:
+        return int(self.segment.shape[0])
+
+    def take(self, idx: I64) -> _Index:
+        """The rows ``idx``, in that order (copied)."""
+        return _Index(self.segment[idx], self.vector_start[idx], self.num_vectors[idx], self.polyline_start[idx],
+                      self.num_polylines[idx], {f: a[idx] for f, a in self.columns.items()})
+
+    @staticmethod
+    def of(arrays: _Arrays, segment: int) -> _Index:
+        """The index of a part's samples, whose ragged rows are segment ``segment``."""
+        return _Index(
+            segment=np.full(arrays.target_polyline.shape[0], segment, np.int64),
+            vector_start=arrays.vector_offsets[:-1].astype(np.int64),
+            num_vectors=np.diff(arrays.vector_offsets).astype(np.int64),
+            polyline_start=arrays.polyline_offsets[:-1].astype(np.int64),
+            num_polylines=np.diff(arrays.polyline_offsets).astype(np.int64),
+            columns={f: getattr(arrays, f) for f in _PER_SAMPLE},
+        )
+
+
+def _cat_index(parts: Sequence[_Index], segment_shift: Sequence[int]) -> _Index:
+    """Indexes concatenated, each one's segment numbers moved by its shift."""
+    def cat(name: str) -> I64:
+        return np.concatenate([getattr(p, name) for p in parts])
+
+    segment = np.concatenate([p.segment + shift for p, shift in zip(parts, segment_shift, strict=True)])
+    return _Index(segment, cat("vector_start"), cat("num_vectors"), cat("polyline_start"), cat("num_polylines"),
+                  {f: np.concatenate([p.columns[f] for p in parts]) for f in _PER_SAMPLE})
+
+
+@dataclass(frozen=True)
+class _MemorySegment:
+    """Ragged columns held in memory (a store built from samples, or a part that cannot be read lazily)."""
+
+    columns: dict[str, npt.NDArray[Any]]
+
+    def rows(self, column: str) -> int:
+        """Rows of ``column``."""
+        return int(self.columns[column].shape[0])
+
+
+@dataclass(frozen=True)
+class _FileSegment:
+    """Ragged columns left in a part file: where each one's row 0 lies, and how many rows it has.
+
+    ``stamp`` (inode, size, modification time) is the file's at load time: a part rewritten since
+    (a re-run ``preprocess --overwrite``) is refused rather than read at stale positions.
+    """
+
+    path: str
+    offsets: dict[str, int]
+    num_rows: dict[str, int]
+    stamp: tuple[int, int, int]
+
+    def rows(self, column: str) -> int:
+        """Rows of ``column``."""
+        return self.num_rows[column]
+
+    def open(self) -> int:
+        """A read-only descriptor of the part file, checked to be the file that was loaded."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY | getattr(os, "O_BINARY", 0))
+        except OSError as exc:
+            raise ValueError(f"{self.path}: sample store part unreadable since it was loaded ({exc})") from exc
+        if _stamp(os.fstat(fd)) != self.stamp:
+            os.close(fd)
+            raise ValueError(f"{self.path}: sample store part changed since it was loaded; load the cache again")
+        return fd
+
+
+_Segment = _MemorySegment | _FileSegment
+
+
+def _stamp(st: os.stat_result) -> tuple[int, int, int]:
+    return int(st.st_ino), int(st.st_size), int(st.st_mtime_ns)
+
+
+def _pread_into(fd: int, buf: npt.NDArray[np.uint8], position: int) -> int:
+    """Read into ``buf`` from byte ``position`` of ``fd``; returns how many bytes came (0 at the end of the file)."""
+    if hasattr(os, "preadv"):
+        return os.preadv(fd, [buf.data], position)
+    data = os.pread(fd, buf.size, position)
+    buf[: len(data)] = np.frombuffer(data, np.uint8)
+    return len(data)
+
+
+def _read_exactly(fd: int, buf: npt.NDArray[np.uint8], position: int, path: str) -> None:
+    done = 0
+    while done < buf.size:
+        got = _pread_into(fd, buf[done:], position + done)
+        if got == 0:
+            raise ValueError(f"{path}: sample store part truncated (no data at byte {position + done})")
+        done += got
+
+
+def _runs(segment: I64, position: I64, dest: I64, size: I64) -> tuple[I64, I64, I64, I64]:
+    """Reads (segment, file position, destination, bytes) merged where both sides are contiguous; empty ones dropped.
+
+    Consecutive samples of one part are adjacent in its file, so an in-order pass (evaluation) reads each
+    part's rows in one call per column.
+    """
+    keep = size > 0
+    segment, position, dest, size = segment[keep], position[keep], dest[keep], size[keep]
+    if not size.size:
+        return segment, position, dest, size
+    joined = (segment[1:] == segment[:-1]) & (position[1:] == position[:-1] + size[:-1]) & (
+        dest[1:] == dest[:-1] + size[:-1])
+    first = np.flatnonzero(np.concatenate(([True], ~joined)))
+    last = np.concatenate((first[1:], [size.size])) - 1
+    return segment[first], position[first], dest[first], position[last] + size[last] - position[first]
+
+
+@dataclass(frozen=True)
+class _Span:
+    """The chosen samples' rows of one kind (vectors or polylines): source starts, counts, output starts."""
+
+    start: I64
+    count: I64
+    out: I64
+
+    def take(self, pick: I64) -> _Span:
+        return _Span(self.start[pick], self.count[pick], self.out[pick])
+
+
+def _read_memory(segment: _MemorySegment, spans: dict[str, _Span], outs: dict[str, npt.NDArray[Any]],
+                 whole: bool) -> None:
+    """Gather a memory segment's rows into ``outs``; ``whole``: its samples are all of them, in order."""
+    for kind, columns in (("vector", _VECTOR_COLUMNS), ("polyline", _POLYLINE_COLUMNS)):
+        span = spans[kind]
+        group, within = ragged_arange(span.count)
+        rows = span.start[group] + within
+        for c in columns:
+            if whole:
+                np.take(segment.columns[c], rows, axis=0, out=outs[c])
+            else:
+                outs[c][span.out[group] + within] = segment.columns[c][rows]
+
+
+def _check_rows(index: _Index, segments: Sequence[_Segment], where: str) -> None:
+    n = len(index)
+    locations = (index.vector_start, index.num_vectors, index.polyline_start, index.num_polylines)
+    ok = all(a.shape[:1] == (n,) for a in (*locations, *index.columns.values())) and set(index.columns) == set(
+        _PER_SAMPLE)
+    if ok and n:
+        seg = index.segment
+        ok = bool(seg.min() >= 0 and seg.max() < len(segments))
+        for start, count, column in ((index.vector_start, index.num_vectors, "vectors"),
+                                     (index.polyline_start, index.num_polylines, "polyline_category")):
+            limit = np.array([s.rows(column) for s in segments], np.int64)
+            ok = ok and bool((start >= 0).all() and (count >= 0).all() and (start + count <= limit[seg]).all())
+    if not ok:
+        raise ValueError(f"{where}: inconsistent sample store arrays (offsets or lengths do not match)")
 
 
 def _check_consistent(a: _Arrays, where: str) -> None:
@@ -116,6 +307,8 @@ def _check_consistent(a: _Arrays, where: str) -> None:
         and a.polyline_offsets.shape == (n + 1,)
         and int(a.vector_offsets[-1]) == a.vectors.shape[0] == a.vector_polyline.shape[0]
         and int(a.polyline_offsets[-1]) == a.polyline_category.shape[0] == a.polyline_id_xy.shape[0]
+        and int(a.vector_offsets[0]) == 0 == int(a.polyline_offsets[0])
+        and bool((np.diff(a.vector_offsets) >= 0).all() and (np.diff(a.polyline_offsets) >= 0).all())
         and a.vectors.ndim == 2
         and a.vectors.shape[1] == NUM_FEATURES
         and all(getattr(a, f).shape[0] == n for f in ("history", "future", "origin", "heading", "scenario_ids"))
@@ -125,11 +318,11 @@ def _check_consistent(a: _Arrays, where: str) -> None:
         raise ValueError(f"{where}: inconsistent sample store arrays (offsets or lengths do not match)")
 
 
-def _check_protocol(a: _Arrays, protocol: DataProtocol | None, where: str) -> None:
+def _check_protocol(history_steps: int, future_steps: int, n: int, protocol: DataProtocol | None, where: str) -> None:
     """A protocol must describe the arrays it labels (an empty store has no lengths to contradict it)."""
-    if protocol is None or a.target_polyline.shape[0] == 0:
+    if protocol is None or n == 0:
         return
-    shape = (a.history.shape[1], a.future.shape[1], a.vectors.shape[1])
+    shape = (history_steps, future_steps, NUM_FEATURES)
     claimed = (protocol.history_steps, protocol.future_steps, protocol.num_features)
     if shape != claimed:
         raise ProtocolError(f"{where}: samples have (history, future, features) {shape} but the data protocol "
@@ -149,56 +342,132 @@ def _legacy_protocol(cache_dir: Path, store: SampleStore) -> DataProtocol | None
                                        future_steps=store.future_steps)
 
 
+class _Header(NamedTuple):
+    """Shape, dtype and data position (first byte, end) of one ``.npy`` member of an uncompressed ``.npz``."""
+
+    shape: tuple[int, ...]
+    dtype: np.dtype[Any]
+    fortran: bool
+    offset: int
+    end: int
+
+
+def _ragged_rows(contents: dict[str, npt.NDArray[Any]]) -> tuple[int, int] | None:
+    """(vector rows, polyline rows) a part's offsets announce; None when they are missing or malformed."""
+    vector, polyline = contents.get("vector_offsets"), contents.get("polyline_offsets")
+    if vector is None or polyline is None:
+        return None
+    if not all(o.ndim == 1 and o.size and o.dtype.kind in "iu" for o in (vector, polyline)):
+        return None
+    return int(vector[-1]), int(polyline[-1])
+
+
+def _member_header(f: BinaryIO, info: zipfile.ZipInfo) -> _Header | None:
+    """Where a stored member's array data lies in the file; None when it is compressed or not a plain .npy."""
+    if info.compress_type != zipfile.ZIP_STORED:
+        return None
+    f.seek(info.header_offset)
+    fixed = f.read(_ZIP_LOCAL_HEADER.size)
+    if len(fixed) != _ZIP_LOCAL_HEADER.size:
+        return None
+    head = _ZIP_LOCAL_HEADER.unpack(fixed)
+    if head[0] != _ZIP_LOCAL_MAGIC:
+        return None
+    start = info.header_offset + _ZIP_LOCAL_HEADER.size + head[-2] + head[-1]  # + name + extra field
+    f.seek(start)
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+    else:
+        return None
+    return _Header(tuple(shape), np.dtype(dtype), bool(fortran), f.tell(), start + info.file_size)
+
+
+def _file_segment(path: Path, vector_rows: int, polyline_rows: int) -> _FileSegment | None:
+    """The part's ragged columns left in the file, or None when one cannot be read in place (then load it)."""
+    if not LAZY_READS:
+        return None
+    offsets: dict[str, int] = {}
+    with open(path, "rb") as f:
+        members = {info.filename: info for info in zipfile.ZipFile(f).infolist()}
+        for c in _RAGGED:
+            info = members.get(f"{c}.npy")
+            h = None if info is None else _member_header(f, info)
+            rows = vector_rows if c in _VECTOR_COLUMNS else polyline_rows
+            if (h is None or h.fortran or h.dtype != _DTYPES[c] or h.shape != (rows, *_ROW_SHAPES[c])
+                    or h.end - h.offset != rows * _ROW_BYTES[c]):
+                return None
+            offsets[c] = h.offset
+        stamp = _stamp(os.fstat(f.fileno()))
+    num_rows = {c: vector_rows if c in _VECTOR_COLUMNS else polyline_rows for c in _RAGGED}
+    return _FileSegment(str(path), offsets, num_rows, stamp)
+
+
 class SampleStore:
     """Flat storage of many :class:`~vectornet.data.sample.Sample` objects.
 
-    Args:
-        arrays: the flat columns.
-        protocol: the data protocol the samples were made under; None when unknown.
+    Built from samples it holds everything in memory; loaded from a cache it reads the big ragged
+    columns from the part files per batch (see the module's docstring). Either way, it is immutable:
+    :meth:`subset`, :meth:`concatenate` and :meth:`with_protocol` share its columns and files.
     """
 
-    def __init__(self, arrays: _Arrays, protocol: DataProtocol | None = None) -> None:
-        _check_consistent(arrays, "sample store")
-        _check_protocol(arrays, protocol, "sample store")
-        self._a = arrays
+    def __init__(self, index: _Index, segments: Sequence[_Segment], protocol: DataProtocol | None = None) -> None:
+        _check_rows(index, segments, "sample store")
+        _check_protocol(index.columns["history"].shape[1], index.columns["future"].shape[1], len(index), protocol,
+                        "sample store")
+        self._ix = index
+        self._segments = tuple(segments)
         self._protocol = protocol
+        self._in_file = np.array([isinstance(s, _FileSegment) for s in self._segments], np.bool_)
+        self._file_offsets = {
+            c: np.array([s.offsets[c] if isinstance(s, _FileSegment) else -1 for s in self._segments], np.int64)
+            for c in _RAGGED
+        }
 
     # Construction and persistence.
+
+    @staticmethod
+    def _from_arrays(arrays: _Arrays, protocol: DataProtocol | None = None,
+                     segment: _FileSegment | None = None) -> SampleStore:
+        """A store of one part's arrays; its ragged columns come from ``segment`` when given, else ``arrays``."""
+        ragged: _Segment = segment if segment is not None else _MemorySegment({c: getattr(arrays, c) for c in _RAGGED})
+        return SampleStore(_Index.of(arrays, 0), [ragged], protocol)
 
     @staticmethod
     def from_samples(samples: Sequence[Sample], protocol: DataProtocol | None = None) -> SampleStore:
         """Concatenate samples (all with the same history and future lengths, made under ``protocol``) into a store."""
         if not samples:
-            return SampleStore(_empty_arrays())
+            return SampleStore._from_arrays(_empty_arrays())
         lengths = {(s.history.shape[0], s.future.shape[0]) for s in samples}
         if len(lengths) > 1:
             raise ValueError(f"samples have different (history, future) lengths: {sorted(lengths)}")
         num_vec = np.fromiter((s.num_vectors for s in samples), np.int64, len(samples))
         num_poly = np.fromiter((s.num_polylines for s in samples), np.int64, len(samples))
-        return SampleStore(
-            _Arrays(
-                vectors=np.concatenate([s.vectors for s in samples]).astype(np.float32, copy=False),
-                vector_polyline=np.concatenate([s.vector_polyline for s in samples]).astype(np.int64, copy=False),
-                vector_offsets=offsets_from_counts(num_vec),
-                polyline_category=np.concatenate([s.polyline_category for s in samples]).astype(np.int64),
-                polyline_id_xy=np.concatenate([s.polyline_id_xy for s in samples]).astype(np.float32),
-                polyline_offsets=offsets_from_counts(num_poly),
-                target_polyline=np.fromiter((s.target_polyline for s in samples), np.int64, len(samples)),
-                history=np.stack([s.history for s in samples]).astype(np.float32),
-                history_valid=np.stack([s.history_valid for s in samples]).astype(np.bool_),
-                future=np.stack([s.future for s in samples]).astype(np.float32),
-                future_valid=np.stack([s.future_valid for s in samples]).astype(np.bool_),
-                origin=np.stack([s.origin for s in samples]).astype(np.float64),
-                heading=np.fromiter((s.heading for s in samples), np.float64, len(samples)),
-                scenario_ids=np.array([s.scenario_id for s in samples], dtype=np.str_),
-                track_ids=np.array([s.track_id for s in samples], dtype=np.str_),
-            ),
-            protocol,
+        arrays = _Arrays(
+            vectors=np.concatenate([s.vectors for s in samples]).astype(np.float32, copy=False),
+            vector_polyline=np.concatenate([s.vector_polyline for s in samples]).astype(np.int64, copy=False),
+            vector_offsets=offsets_from_counts(num_vec),
+            polyline_category=np.concatenate([s.polyline_category for s in samples]).astype(np.int64),
+            polyline_id_xy=np.concatenate([s.polyline_id_xy for s in samples]).astype(np.float32),
+            polyline_offsets=offsets_from_counts(num_poly),
+            target_polyline=np.fromiter((s.target_polyline for s in samples), np.int64, len(samples)),
+            history=np.stack([s.history for s in samples]).astype(np.float32),
+            history_valid=np.stack([s.history_valid for s in samples]).astype(np.bool_),
+            future=np.stack([s.future for s in samples]).astype(np.float32),
+            future_valid=np.stack([s.future_valid for s in samples]).astype(np.bool_),
+            origin=np.stack([s.origin for s in samples]).astype(np.float64),
+            heading=np.fromiter((s.heading for s in samples), np.float64, len(samples)),
+            scenario_ids=np.array([s.scenario_id for s in samples], dtype=np.str_),
+            track_ids=np.array([s.track_id for s in samples], dtype=np.str_),
         )
+        _check_consistent(arrays, "sample store")
+        return SampleStore._from_arrays(arrays, protocol)
 
     @staticmethod
     def concatenate(stores: Sequence[SampleStore]) -> SampleStore:
-        """One store holding the samples of ``stores`` in order (empty stores are ignored).
+        """One store holding the samples of ``stores`` in order (empty stores are ignored); nothing is copied.
 
         The result records the stores' protocol when every one records it.
 
@@ -211,39 +480,40 @@ class SampleStore:
         for i, p in enumerate(known[1:], start=2):
             check_compatible(known[0], p, what=f"sample store {i} of {len(known)} against the first")
         protocol = known[0] if known and len(known) == len(full) else None
-        parts = [s._a for s in full]
-        if not parts:
-            return SampleStore(_empty_arrays())
-        if len(parts) == 1:
-            return SampleStore(parts[0], protocol)
-        lengths = {(p.history.shape[1], p.future.shape[1]) for p in parts}
+        if not full:
+            return SampleStore._from_arrays(_empty_arrays())
+        if len(full) == 1:
+            return full[0].with_protocol(protocol)
+        lengths = {(s.history_steps, s.future_steps) for s in full}
         if len(lengths) > 1:
             raise ValueError(f"stores have different (history, future) lengths: {sorted(lengths)}")
+        shifts = np.cumsum([0] + [len(s._segments) for s in full[:-1]]).tolist()
+        index = _cat_index([s._ix for s in full], shifts)
+        return SampleStore(index, [seg for s in full for seg in s._segments], protocol)
 
-        def cat_offsets(name: str) -> I64:
-            offs = [getattr(p, name) for p in parts]
-            shift = np.cumsum([0] + [int(o[-1]) for o in offs[:-1]])
-            return np.concatenate([offs[0][:1]] + [o[1:] + s for o, s in zip(offs, shift, strict=True)])
-
-        merged = {
-            f: np.concatenate([getattr(p, f) for p in parts])
-            for f in _FIELDS
-            if f not in ("vector_offsets", "polyline_offsets")
-        }
-        return SampleStore(
-            _Arrays(
-                vector_offsets=cat_offsets("vector_offsets"),
-                polyline_offsets=cat_offsets("polyline_offsets"),
-                **merged,
-            ),
-            protocol,
-        )
+    def _flat(self) -> _Arrays:
+        """Every column as the flat arrays of a part file (a loaded store reads its rows)."""
+        if not len(self):
+            return _empty_arrays(self.history_steps, self.future_steps)
+        ix = self._ix
+        vector_offsets, polyline_offsets = offsets_from_counts(ix.num_vectors), offsets_from_counts(ix.num_polylines)
+        only = self._segments[0] if len(self._segments) == 1 else None
+        if (isinstance(only, _MemorySegment) and only.rows("vectors") == vector_offsets[-1]
+                and only.rows("polyline_category") == polyline_offsets[-1]
+                and np.array_equal(ix.vector_start, vector_offsets[:-1])
+                and np.array_equal(ix.polyline_start, polyline_offsets[:-1])):
+            ragged = only.columns  # a store built from samples is its one segment, in order: nothing to gather
+        else:
+            ragged = self._gather(np.arange(len(self), dtype=np.int64))[0]
+        return _Arrays(vector_offsets=vector_offsets, polyline_offsets=polyline_offsets, **ragged,
+                       **ix.columns)
 
     def save(self, path: str | Path) -> None:
         """Write the store to one uncompressed ``.npz`` atomically (temp file in the same folder + rename)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {f: getattr(self._a, f) for f in _FIELDS}
+        flat = self._flat()
+        arrays = {f: getattr(flat, f) for f in _FIELDS}
         arrays["format_version"] = np.array(FORMAT_VERSION, dtype=np.int64)
         if self._protocol is not None:
             arrays[_PROTOCOL_KEY] = np.array(self._protocol.to_json(), dtype=np.str_)
@@ -257,20 +527,37 @@ class SampleStore:
             raise
 
     @staticmethod
-    def load_file(path: str | Path) -> SampleStore:
-        """Read one ``.npz`` written by :meth:`save` (never unpickles)."""
+    def load_file(path: str | Path, *, lazy: bool = True) -> SampleStore:
+        """Read one ``.npz`` written by :meth:`save` (never unpickles).
+
+        Args:
+            path: the part file.
+            lazy: leave the ragged columns in the file, read per batch (see the module's docstring); off, or
+                where the file or platform does not allow it, everything is read into memory now.
+        """
         path = Path(path)
+        segment: _FileSegment | None = None
         try:
             with np.load(path, allow_pickle=False) as z:
-                contents = {name: z[name] for name in z.files}
-        except (OSError, EOFError, ValueError) as e:
+                names = set(z.files)
+                contents = {name: z[name] for name in names - set(_RAGGED)}
+                rows = _ragged_rows(contents)
+                if lazy and rows is not None:
+                    segment = _file_segment(path, *rows)
+                if segment is None:
+                    contents.update({c: z[c].astype(_DTYPES[c], copy=False) for c in _RAGGED if c in names})
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile, struct.error) as e:
             raise ValueError(f"{path}: unreadable sample store file ({e})") from e
-        missing = [f for f in _FIELDS if f not in contents]
+        missing = [f for f in _FIELDS if f not in names]
         if missing:
             raise ValueError(f"{path}: not a sample store file, missing arrays {missing}")
         version = int(contents.get("format_version", -1))
         if version != FORMAT_VERSION:
             raise ValueError(f"{path}: sample store format version {version}, expected {FORMAT_VERSION}")
+        if segment is not None:
+            # Shaped stand-ins that take no memory, so the checks below see the columns left in the file.
+            contents.update({c: np.broadcast_to(np.zeros((), _DTYPES[c]), (segment.rows(c), *_ROW_SHAPES[c]))
+                             for c in _RAGGED})
         arrays = _Arrays(**{f: contents[f] for f in _FIELDS})
         _check_consistent(arrays, str(path))
         protocol = None
@@ -279,8 +566,9 @@ class SampleStore:
                 protocol = DataProtocol.from_json(str(contents[_PROTOCOL_KEY]))
             except ProtocolError as exc:
                 raise ValueError(f"{path}: {exc}") from None
-            _check_protocol(arrays, protocol, str(path))
-        return SampleStore(arrays, protocol)
+            _check_protocol(arrays.history.shape[1], arrays.future.shape[1], arrays.target_polyline.shape[0],
+                            protocol, str(path))
+        return SampleStore._from_arrays(arrays, protocol, segment)
 
     @staticmethod
     def part_files(cache_dir: str | Path) -> list[Path]:
@@ -289,8 +577,10 @@ class SampleStore:
         return [p for _, p in sorted(found)]
 
     @staticmethod
-    def load(cache_dir: str | Path) -> SampleStore:
+    def load(cache_dir: str | Path, *, lazy: bool = True) -> SampleStore:
         """All parts present in a preprocessed cache folder, concatenated in chunk order, with their protocol.
+
+        ``lazy`` (default) leaves the ragged columns in the part files (:meth:`load_file`).
 
         Raises:
             FileNotFoundError: no such folder, or no part in it.
@@ -303,7 +593,7 @@ class SampleStore:
         if not files:
             raise FileNotFoundError(f"sample cache folder {cache_dir} holds no {PART_GLOB} files")
         try:
-            store = SampleStore.concatenate([SampleStore.load_file(p) for p in files])
+            store = SampleStore.concatenate([SampleStore.load_file(p, lazy=lazy) for p in files])
         except ProtocolError as exc:
             raise ProtocolError(f"cache {cache_dir}: {exc}") from None
         if store.protocol is None and len(store):
@@ -313,7 +603,7 @@ class SampleStore:
     # Access.
 
     def __len__(self) -> int:
-        return int(self._a.target_polyline.shape[0])
+        return len(self._ix)
 
     @property
     def protocol(self) -> DataProtocol | None:
@@ -321,38 +611,43 @@ class SampleStore:
         return self._protocol
 
     def with_protocol(self, protocol: DataProtocol | None) -> SampleStore:
-        """The same samples (arrays shared) labelled with ``protocol``."""
-        return SampleStore(self._a, protocol)
+        """The same samples (arrays and files shared) labelled with ``protocol``."""
+        return SampleStore(self._ix, self._segments, protocol)
+
+    @property
+    def lazy(self) -> bool:
+        """Whether some ragged columns are read from part files per batch rather than held in memory."""
+        return bool(self._in_file.any())
 
     @property
     def history_steps(self) -> int:
         """History length H of every sample."""
-        return int(self._a.history.shape[1])
+        return int(self._ix.columns["history"].shape[1])
 
     @property
     def future_steps(self) -> int:
         """Future length T of every sample."""
-        return int(self._a.future.shape[1])
+        return int(self._ix.columns["future"].shape[1])
 
     @property
     def scenario_ids(self) -> Str:
         """Scenario id of every sample."""
-        return self._a.scenario_ids
+        return self._ix.columns["scenario_ids"]
 
     @property
     def track_ids(self) -> Str:
         """Target track id of every sample."""
-        return self._a.track_ids
+        return self._ix.columns["track_ids"]
 
     @property
     def num_vectors(self) -> I64:
         """Vectors per sample."""
-        return np.diff(self._a.vector_offsets)
+        return self._ix.num_vectors.copy()
 
     @property
     def num_polylines(self) -> I64:
         """Polylines per sample."""
-        return np.diff(self._a.polyline_offsets)
+        return self._ix.num_polylines.copy()
 
     def _index(self, indices: npt.ArrayLike) -> I64:
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
@@ -361,70 +656,94 @@ class SampleStore:
             raise IndexError(f"sample index out of range for a store of {n} samples")
         return np.where(idx < 0, idx + n, idx)
 
+    def _gather(self, idx: I64) -> tuple[dict[str, npt.NDArray[Any]], I64, I64]:
+        """The ragged columns of samples ``idx`` concatenated in that order, and each sample's row counts."""
+        ix = self._ix
+        num_vec, num_poly = ix.num_vectors[idx], ix.num_polylines[idx]
+        vec_out, poly_out = offsets_from_counts(num_vec), offsets_from_counts(num_poly)
+        spans = {"vector": _Span(ix.vector_start[idx], num_vec, vec_out[:-1]),
+                 "polyline": _Span(ix.polyline_start[idx], num_poly, poly_out[:-1])}
+        outs = {c: np.empty((int((vec_out if c in _VECTOR_COLUMNS else poly_out)[-1]), *_ROW_SHAPES[c]), _DTYPES[c])
+                for c in _RAGGED}
+        seg = ix.segment[idx]
+        used = np.unique(seg)
+        for s in used[~self._in_file[used]].tolist():
+            segment = self._segments[s]
+            assert isinstance(segment, _MemorySegment)
+            whole = used.size == 1
+            pick = np.flatnonzero(seg == s)
+            _read_memory(segment, spans if whole else {k: v.take(pick) for k, v in spans.items()}, outs, whole)
+        if self._in_file[used].any():
+            pick = np.flatnonzero(self._in_file[seg])
+            self._read_files(seg[pick], {k: v.take(pick) for k, v in spans.items()}, outs)
+        return outs, num_vec, num_poly
+
+    def _read_files(self, seg: I64, spans: dict[str, _Span], outs: dict[str, npt.NDArray[Any]]) -> None:
+        """Read the chosen samples' rows from their part files into ``outs``, one open file per part."""
+        fds: dict[int, int] = {}
+        try:
+            for c in _RAGGED:
+                span = spans["vector" if c in _VECTOR_COLUMNS else "polyline"]
+                size = _ROW_BYTES[c]
+                dest = outs[c].reshape(-1).view(np.uint8)
+                runs = _runs(seg, self._file_offsets[c][seg] + span.start * size, span.out * size, span.count * size)
+                for s, position, at, nbytes in zip(*(r.tolist() for r in runs), strict=True):
+                    segment = self._segments[s]
+                    assert isinstance(segment, _FileSegment)
+                    if s not in fds:
+                        fds[s] = segment.open()
+                    _read_exactly(fds[s], dest[at : at + nbytes], position, segment.path)
+        finally:
+            for fd in fds.values():
+                os.close(fd)
+
     def __getitem__(self, i: int) -> Sample:
-        k = int(self._index([i])[0])
-        a = self._a
-        v0, v1 = int(a.vector_offsets[k]), int(a.vector_offsets[k + 1])
-        p0, p1 = int(a.polyline_offsets[k]), int(a.polyline_offsets[k + 1])
+        k = self._index([i])
+        ragged, _, _ = self._gather(k)
+        c, j = self._ix.columns, int(k[0])
         return Sample(
-            scenario_id=str(a.scenario_ids[k]),
-            track_id=str(a.track_ids[k]),
-            vectors=a.vectors[v0:v1],
-            vector_polyline=a.vector_polyline[v0:v1],
-            polyline_category=a.polyline_category[p0:p1],
-            polyline_id_xy=a.polyline_id_xy[p0:p1],
-            target_polyline=int(a.target_polyline[k]),
-            history=a.history[k],
-            history_valid=a.history_valid[k],
-            future=a.future[k],
-            future_valid=a.future_valid[k],
-            origin=a.origin[k],
-            heading=float(a.heading[k]),
+            scenario_id=str(c["scenario_ids"][j]),
+            track_id=str(c["track_ids"][j]),
+            vectors=ragged["vectors"],
+            vector_polyline=ragged["vector_polyline"],
+            polyline_category=ragged["polyline_category"],
+            polyline_id_xy=ragged["polyline_id_xy"],
+            target_polyline=int(c["target_polyline"][j]),
+            history=c["history"][j],
+            history_valid=c["history_valid"][j],
+            future=c["future"][j],
+            future_valid=c["future_valid"][j],
+            origin=c["origin"][j],
+            heading=float(c["heading"][j]),
         )
 
     def subset(self, indices: npt.ArrayLike) -> SampleStore:
-        """A new store of the chosen samples, in the given order (arrays are copied)."""
-        idx = self._index(indices)
-        a = self._a
-        vec_rows, num_vec = _ragged_rows(a.vector_offsets, idx)
-        poly_rows, num_poly = _ragged_rows(a.polyline_offsets, idx)
-        return SampleStore(
-            _Arrays(
-                vectors=a.vectors[vec_rows],
-                vector_polyline=a.vector_polyline[vec_rows],
-                vector_offsets=offsets_from_counts(num_vec),
-                polyline_category=a.polyline_category[poly_rows],
-                polyline_id_xy=a.polyline_id_xy[poly_rows],
-                polyline_offsets=offsets_from_counts(num_poly),
-                **{f: getattr(a, f)[idx] for f in _PER_SAMPLE},
-            ),
-            self._protocol,
-        )
+        """A new store of the chosen samples, in the given order (per-sample columns copied, ragged ones shared)."""
+        return SampleStore(self._ix.take(self._index(indices)), self._segments, self._protocol)
 
     def batch(self, indices: npt.ArrayLike) -> Batch:
         """The :class:`Batch` of the chosen samples; equal to ``collate([store[i] for i in indices])``."""
         idx = self._index(indices)
         if idx.size == 0:
             raise ValueError("cannot batch an empty list of samples")
-        a = self._a
-        vec_rows, num_vec = _ragged_rows(a.vector_offsets, idx)
-        poly_rows, num_poly = _ragged_rows(a.polyline_offsets, idx)
+        c = self._ix.columns
+        ragged, num_vec, num_poly = self._gather(idx)
         poly_start = offsets_from_counts(num_poly)[:-1]
-        vector_polyline = a.vector_polyline[vec_rows] + np.repeat(poly_start, num_vec)
+        vector_polyline = ragged["vector_polyline"] + np.repeat(poly_start, num_vec)
         return Batch(
-            vectors=torch.from_numpy(np.take(a.vectors, vec_rows, axis=0)),
+            vectors=torch.from_numpy(ragged["vectors"]),
             vector_polyline=torch.from_numpy(vector_polyline),
             polyline_scene=torch.from_numpy(np.repeat(np.arange(idx.size, dtype=np.int64), num_poly)),
-            polyline_category=torch.from_numpy(a.polyline_category[poly_rows]),
-            polyline_id_xy=torch.from_numpy(a.polyline_id_xy[poly_rows]),
+            polyline_category=torch.from_numpy(ragged["polyline_category"]),
+            polyline_id_xy=torch.from_numpy(ragged["polyline_id_xy"]),
             polyline_offsets=torch.from_numpy(offsets_from_counts(num_poly)),
-            target_polyline=torch.from_numpy(a.target_polyline[idx] + poly_start),
-            history=torch.from_numpy(a.history[idx]),
-            history_valid=torch.from_numpy(a.history_valid[idx]),
-            future=torch.from_numpy(a.future[idx]),
-            future_valid=torch.from_numpy(a.future_valid[idx]),
-            origin=torch.from_numpy(a.origin[idx]),
-            heading=torch.from_numpy(a.heading[idx]),
-            scenario_ids=a.scenario_ids[idx].tolist(),
-            track_ids=a.track_ids[idx].tolist(),
+            target_polyline=torch.from_numpy(c["target_polyline"][idx] + poly_start),
+            history=torch.from_numpy(c["history"][idx]),
+            history_valid=torch.from_numpy(c["history_valid"][idx]),
+            future=torch.from_numpy(c["future"][idx]),
+            future_valid=torch.from_numpy(c["future_valid"][idx]),
+            origin=torch.from_numpy(c["origin"][idx]),
+            heading=torch.from_numpy(c["heading"][idx]),
+            scenario_ids=c["scenario_ids"][idx].tolist(),
+            track_ids=c["track_ids"][idx].tolist(),
         )

@@ -31,11 +31,11 @@ from vectornet.data.cache import MANIFEST, SampleStore
 from vectornet.data.protocol import ProtocolGuard
 from vectornet.data.sample import Sample
 from vectornet.data.scenario import Scenario
-from vectornet.data.source import ScenarioSource
-from vectornet.data.tables import DEFAULT_UNKNOWN_MAP_KIND, DROP, INVALID_SCENARIO, MAP_FILE, TableSource
+from vectornet.data.source import CountsUnknownMapKinds, DeclaresInputs, ScenarioSource
+from vectornet.data.tables import DEFAULT_UNKNOWN_MAP_KIND, DROP, INVALID_SCENARIO
 from vectornet.errors import INVALID, UNREADABLE, ScenarioError
 from vectornet.vectorize.config import TARGET_MODES, VectorizeConfig
-from vectornet.vectorize.vectorize import vectorize_scenario
+from vectornet.vectorize.vectorize import vectorize_scenario, vectorize_scenarios
 
 logger = logging.getLogger(__name__)
 DEFAULT_CHUNK_SIZE: Final = 256
@@ -47,6 +47,11 @@ LAYOUTS: Final = {
     "argoverse1": "<seq>.csv files, directly or in data/",
     "argoverse2": "one <id>/ folder per scenario, with scenario_<id>.parquet and log_map_archive_<id>.json",
 }
+
+
+# Sources opened in this process, by format, path and options: a worker keeps one for all its chunks, so what a
+# reader caches (a tables reader's decoded row groups) serves the next chunk too. preprocess() drops its own.
+_OPEN_SOURCES: dict[str, ScenarioSource] = {}
 
 
 class CacheConfigError(ValueError):
@@ -131,6 +136,22 @@ def _read_json(path: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
+def _source_key(fmt: str, path: str, options: dict[str, Any]) -> str:
+    return json.dumps([fmt, path, options], sort_keys=True, default=str)
+
+
+def _open_source(task: _Task) -> ScenarioSource:
+    key = _source_key(task.fmt, task.path, task.options)
+    source = _OPEN_SOURCES.get(key)
+    if source is None:
+        source = _OPEN_SOURCES[key] = readers.open_source(task.fmt, task.path, **task.options)
+    return source
+
+
+def _unknown_map_kinds(source: ScenarioSource | None) -> Counter[str]:
+    return Counter(source.unknown_map_kinds()) if isinstance(source, CountsUnknownMapKinds) else Counter()
+
+
 def _load_each(source: ScenarioSource, keys: Sequence[str]) -> Iterator[tuple[str, Scenario | ScenarioError]]:
     """Pairs (key, scenario or error); a reader that raises is retried key by key, so one file cannot sink a chunk."""
     done = 0
@@ -148,6 +169,21 @@ def _load_each(source: ScenarioSource, keys: Sequence[str]) -> Iterator[tuple[st
             yield key, ScenarioError(UNREADABLE, f"{type(exc).__name__}: {exc}", scenario_id=key)
 
 
+def _vectorize_chunk(scenes: list[Scenario], config: VectorizeConfig) -> list[list[Sample] | Exception]:
+    """The samples of every scene, or its error; the scenes are vectorized together."""
+    try:
+        return list(vectorize_scenarios(scenes, config))
+    except Exception:  # a failure that is no ScenarioError: redo scene by scene to know which scene it was
+        pass
+    out: list[list[Sample] | Exception] = []
+    for scene in scenes:
+        try:
+            out.append(vectorize_scenario(scene, config))
+        except Exception as exc:  # reported for this scene alone
+            out.append(exc)
+    return out
+
+
 def _process(task: _Task) -> dict[str, Any]:
     """Vectorize one chunk and write its part files; runs in a worker process."""
     report = _Report(chunk=task.chunk, config_hash=task.config_hash, keys_digest=_keys_digest(task.keys))
@@ -157,16 +193,22 @@ def _process(task: _Task) -> dict[str, Any]:
     guard = ProtocolGuard(config)
     source: ScenarioSource | None = None
     try:
-        source = readers.open_source(task.fmt, task.path, **task.options)
+        source = _open_source(task)
         results: Iterator[tuple[str, Scenario | ScenarioError]] = _load_each(source, list(task.keys))
     except Exception as exc:  # an unopenable source skips the chunk's keys, reported
         err = ScenarioError(UNREADABLE, f"cannot open source: {type(exc).__name__}: {exc}")
         results = iter([(k, err.located(scenario_id=k)) for k in task.keys])
-    for key, result in results:
+    # A source serves many chunks: this chunk's unknown map kinds are what its loads add to the source's count.
+    kinds_before = _unknown_map_kinds(source)
+    loaded = list(results)
+    vectorized = iter(_vectorize_chunk([r for _, r in loaded if isinstance(r, Scenario)], config))
+    for key, result in loaded:
         report.scenarios += 1
         if isinstance(result, Scenario):
+            scene_samples = next(vectorized)
             try:
-                scene_samples = vectorize_scenario(result, config)
+                if isinstance(scene_samples, Exception):
+                    raise scene_samples
                 guard.admit(result.hz, scene_samples, scenario_id=result.scenario_id)
                 samples.extend(scene_samples)
                 continue
@@ -182,7 +224,7 @@ def _process(task: _Task) -> dict[str, Any]:
             report.error = {"key": key, "reason": err.reason, "message": err.detail, "path": err.path or task.path}
             break
     report.skipped = dict(skipped)
-    report.unknown_map_kinds = source.unknown_map_kinds() if isinstance(source, TableSource) else {}
+    report.unknown_map_kinds = dict(_unknown_map_kinds(source) - kinds_before)
     report.samples = len(samples)
     report.data_protocol = None if guard.protocol is None else guard.protocol.to_dict()
     if report.error is None:
@@ -314,7 +356,7 @@ def preprocess(
         raise ValueError(f"workers and chunk_size must be >= 1, got {workers} and {chunk_size}")
     options = dict(source_options or {})
     in_path = str(input_path)
-    keys = _input_keys(fmt, in_path, options, config)
+    source, keys = _input_keys(fmt, in_path, options, config)
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     digest = config_hash(fmt, config, chunk_size, options)
@@ -336,6 +378,9 @@ def preprocess(
         if c % count == index and c not in done
     ]
     bar = tqdm(total=sum(len(t.keys) for t in tasks), unit="scene", disable=not progress, desc="preprocess")
+    # Chunks run in this process reuse the source that listed the keys.
+    source_key = _source_key(fmt, in_path, options)
+    _OPEN_SOURCES[source_key] = source
     try:
         for report in _run(tasks, workers):
             bar.update(int(report["scenarios"]))
@@ -343,6 +388,7 @@ def preprocess(
                 e = report["error"]
                 raise ScenarioError(e["reason"], e["message"], scenario_id=e["key"], path=e["path"])
     finally:
+        _OPEN_SOURCES.pop(source_key, None)
         bar.close()
     manifest = _manifest(fmt, in_path, config, digest, chunk_size, total, _done_reports(out, digest, chunks), len(keys))
     manifest["shard"] = [index, count]
@@ -360,8 +406,10 @@ def _warn_unknown_map_kinds(in_path: str, counts: dict[str, int], options: dict[
                        "unknown_map_kind=KIND|drop|invalid, docs/formats.md)", in_path, name, polylines, outcome)
 
 
-def _input_keys(fmt: str, in_path: str, options: dict[str, Any], config: VectorizeConfig) -> list[str]:
-    """The source's keys, or an InputError naming what is missing, before any output is written."""
+def _input_keys(
+    fmt: str, in_path: str, options: dict[str, Any], config: VectorizeConfig
+) -> tuple[ScenarioSource, list[str]]:
+    """The source and its keys, or an InputError naming what is missing, before any output is written."""
     folder = Path(in_path)
     if not folder.is_dir():
         raise InputError(f"input folder {folder} does not exist")
@@ -372,11 +420,15 @@ def _input_keys(fmt: str, in_path: str, options: dict[str, Any], config: Vectori
         keys = source.keys()
     except ScenarioError as exc:
         raise InputError(str(exc)) from exc
-    if isinstance(source, TableSource) and config.include_map and not source.has_map():
-        raise InputError(f"no {MAP_FILE} in {folder}: a tables folder needs one unless the map is left out (--no-map)")
+    if isinstance(source, DeclaresInputs):
+        without_map = source.input_files(include_map=False)
+        for path in source.input_files(include_map=config.include_map):
+            if not path.is_file():
+                unless = "" if path in without_map else " unless the map is left out (--no-map)"
+                raise InputError(f"no {path.name} in {folder}: a {fmt} folder needs one{unless}")
     if not keys:
         raise InputError(f"no scenarios in {folder} for --format {fmt}: expected {LAYOUTS[fmt]}")
-    return keys
+    return source, keys
 
 
 def _run(tasks: list[_Task], workers: int) -> Iterator[dict[str, Any]]:

@@ -232,6 +232,7 @@ class ProtocolGuard:
     def __init__(self, config: VectorizeConfig) -> None:
         self.config = config
         self.protocol: DataProtocol | None = None
+        self._split: tuple[float, int, int] | None = None  # (hz, history, future) of self.protocol
 
     def admit(self, hz: float, samples: Sequence[Sample], *, scenario_id: str) -> None:
         """Accept the samples of a scenario sampled at ``hz``.
@@ -242,10 +243,12 @@ class ProtocolGuard:
         """
         if not samples:
             return
-        found = DataProtocol.from_vectorize(self.config, hz=hz, history_steps=int(samples[0].history.shape[0]),
-                                            future_steps=int(samples[0].future.shape[0]))
+        split = (hz, int(samples[0].history.shape[0]), int(samples[0].future.shape[0]))
+        if split == self._split:  # the run's own protocol, without rebuilding it for every scenario
+            return
+        found = DataProtocol.from_vectorize(self.config, hz=hz, history_steps=split[1], future_steps=split[2])
         if self.protocol is None:
-            self.protocol = found
+            self.protocol, self._split = found, split
             return
         diffs = self.protocol.differences(found)
         if diffs:

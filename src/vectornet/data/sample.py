@@ -68,8 +68,8 @@ def to_map_frame(local: F64, origin: F64, heading: float | F64) -> F64:
     return np.stack([c * x - s * y, s * x + c * y], axis=-1) + origin
 
 
-def to_local_frame(points: F64, origin: F64, heading: float) -> F64:
-    """Inverse of :func:`to_map_frame`."""
+def to_local_frame(points: F64, origin: F64, heading: float | F64) -> F64:
+    """Inverse of :func:`to_map_frame`; broadcasts too (many frames at once with ``[T, 1, 2]`` and ``[T, 1]``)."""
     c, s = np.cos(heading), np.sin(heading)
     d = points - origin
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)

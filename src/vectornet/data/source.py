@@ -8,6 +8,7 @@ raised, so one bad scene never stops a long job.
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 from vectornet.data.scenario import Scenario
@@ -24,6 +25,24 @@ class ScenarioSource(Protocol):
 
     def load(self, keys: Sequence[str]) -> Iterator[Scenario | ScenarioError]:
         """Load these scenarios, in the given order, one result per key."""
+        ...
+
+
+@runtime_checkable
+class DeclaresInputs(Protocol):
+    """A source whose scenarios all read the same files, so a missing one is named before any scenario is read."""
+
+    def input_files(self, *, include_map: bool) -> list[Path]:
+        """The files every scenario reads; the map's only when ``include_map``."""
+        ...
+
+
+@runtime_checkable
+class CountsUnknownMapKinds(Protocol):
+    """A source that reads map kinds outside the documented list as a fallback and counts them by name."""
+
+    def unknown_map_kinds(self) -> dict[str, int]:
+        """Map polylines per unknown kind name in the scenarios loaded so far."""
         ...
 
 

@@ -11,7 +11,7 @@ import bisect
 import itertools
 import os
 import uuid
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +46,9 @@ METADATA_KEYS: Final = ("hz", "history_steps", "future_steps")
 LOAD_GROUP: Final = 512
 # Scenarios per written row group; row-group statistics then let readers skip most of the file.
 WRITE_GROUP: Final = 256
+# Decoded row groups a reader keeps per file: the sorted keys of consecutive loads mostly fall in the same one or
+# two, which are then decoded once instead of once per load.
+CACHED_ROW_GROUPS: Final = 2
 # Values of the ``unknown_map_kind`` option besides a kind name: what becomes of a map polyline whose kind is
 # not a PolylineKind (or is null). DROP leaves the polyline out; INVALID_SCENARIO skips its whole scenario.
 DROP: Final = "drop"
@@ -99,9 +102,48 @@ class _Split:
 
     key_bounds: npt.NDArray[np.int64]  # rows of key i: key_bounds[i]:key_bounds[i + 1]
     group_starts: npt.NDArray[np.int64]  # first row of every group (track or polyline), global
+    key_groups: list[int]  # groups of key i: key_groups[i]:key_groups[i + 1]
     group_key: npt.NDArray[np.int64]  # requested-key index of every group
     order: npt.NDArray[np.int64]  # row permutation that sorts the pass
     duplicate_key: npt.NDArray[np.bool_]  # per key: two rows share (group, order) value
+
+
+@dataclass(frozen=True)
+class _RowGroup:
+    """A decoded row group, with the ``[start, stop)`` rows of each scenario when each is one run of rows.
+
+    Files written scenario by scenario are laid out so; a load then takes its scenarios' rows as slices of the
+    group instead of filtering all of it.
+    """
+
+    table: pa.Table
+    runs: dict[str, tuple[int, int]] | None  # None: some scenario's rows are not contiguous
+
+    @staticmethod
+    def of(table: pa.Table) -> _RowGroup:
+        codes, names = _codes(table.column("scenario_id"))
+        if codes.size == 0:
+            return _RowGroup(table, {})
+        starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
+        run_codes = codes[starts]
+        stops = np.append(starts[1:], codes.size)
+        real = run_codes >= 0  # rows without a scenario id belong to no scenario
+        labels = [names[c] for c in run_codes[real].tolist()]
+        runs = dict(zip(labels, zip(starts[real].tolist(), stops[real].tolist(), strict=True), strict=True))
+        return _RowGroup(table, runs if len(runs) == len(labels) and None not in runs else None)
+
+    def rows(self, keys: set[str]) -> pa.Table:
+        """The rows of these scenarios (all rows when the group is not grouped by scenario), in file order."""
+        if self.runs is None:
+            return self.table
+        spans = sorted(self.runs[k] for k in keys if k in self.runs)
+        if not spans:
+            return self.table.slice(0, 0)
+        starts = np.array([a for a, _ in spans], dtype=np.int64)
+        stops = np.array([b for _, b in spans], dtype=np.int64)
+        if (starts[1:] == stops[:-1]).all():
+            return self.table.slice(int(starts[0]), int(stops[-1] - starts[0]))
+        return self.table.take(pa.array(concat_ranges(starts, stops)))
 
 
 class _Parquet:
@@ -111,6 +153,7 @@ class _Parquet:
         self.path = path
         self._file: pq.ParquetFile | None = None
         self._ranges: list[tuple[str, str] | None] = []
+        self._groups: OrderedDict[tuple[int, tuple[str, ...]], _RowGroup] = OrderedDict()
 
     @property
     def file(self) -> pq.ParquetFile:
@@ -147,15 +190,31 @@ class _Parquet:
         return {k.decode(): v.decode() for k, v in raw.items()}
 
     def read(self, columns: Sequence[str], keys: Sequence[str]) -> pa.Table:
-        """Rows of these scenario keys (and possibly others) from the row groups that may hold them."""
+        """Rows of these scenario keys (and possibly others), in file order, from the row groups that may hold them."""
         f = self.file
         ordered = sorted(keys)
         groups = [g for g, r in enumerate(self._ranges) if r is None or _any_between(ordered, r[0], r[1])]
+        if not groups:
+            return f.schema_arrow.empty_table().select(list(columns))
+        wanted = set(ordered)
+        table = pa.concat_tables([self._row_group(g, tuple(columns)).rows(wanted) for g in groups])
+        return table.unify_dictionaries().combine_chunks()
+
+    def _row_group(self, group: int, columns: tuple[str, ...]) -> _RowGroup:
+        """One decoded row group, from the cache of the last CACHED_ROW_GROUPS read."""
+        key = (group, columns)
+        cached = self._groups.get(key)
+        if cached is not None:
+            self._groups.move_to_end(key)
+            return cached
         try:
-            table = f.read_row_groups(groups, columns=list(columns)) if groups else f.schema_arrow.empty_table()
+            table = self.file.read_row_group(group, columns=list(columns)).select(list(columns))
         except (OSError, pa.ArrowException) as exc:
             raise ScenarioError(UNREADABLE, f"cannot read Parquet data: {exc}", path=str(self.path)) from exc
-        return table.select(list(columns)).unify_dictionaries().combine_chunks()
+        decoded = self._groups[key] = _RowGroup.of(table)
+        while len(self._groups) > CACHED_ROW_GROUPS:
+            self._groups.popitem(last=False)
+        return decoded
 
 
 def _any_between(sorted_keys: Sequence[str], lo: str, hi: str) -> bool:
@@ -229,7 +288,8 @@ def _split(
     dup_rows = np.flatnonzero(~new_group[1:] & (w[1:] == w[:-1])) + 1
     duplicate_key = np.zeros(num_keys, dtype=np.bool_)
     duplicate_key[k[dup_rows]] = True
-    return _Split(key_bounds, group_starts, k[group_starts], order, duplicate_key)
+    key_groups = np.searchsorted(group_starts, key_bounds).tolist()
+    return _Split(key_bounds, group_starts, key_groups, k[group_starts], order, duplicate_key)
 
 
 def _appearance_rank(key_index: npt.NDArray[np.int64], codes: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
@@ -309,6 +369,10 @@ class TableSource:
         """Whether the folder holds ``map.parquet``."""
         return self._map.path.is_file()
 
+    def input_files(self, *, include_map: bool) -> list[Path]:
+        """``tracks.parquet``, and ``map.parquet`` when the map is vectorized (without it every map is empty)."""
+        return [self._tracks.path, self._map.path] if include_map else [self._tracks.path]
+
     def keys(self) -> list[str]:
         """All scenario ids in ``tracks.parquet``, sorted.
 
@@ -354,9 +418,11 @@ class TableSource:
             i = position[key]
             try:
                 tracks, city = track_part(i, key)
-                lines = MapPolylines.empty()
-                if map_part is not None:
-                    self._unknown_kinds.update(map_part.unknown_kinds(i))
+                if map_part is None:
+                    lines = MapPolylines.empty()
+                else:
+                    if map_part.any_unknown:
+                        self._unknown_kinds.update(map_part.unknown_kinds(i))
                     lines = map_part(i, key)
                 scenario = Scenario(key, tracks, lines, hz, history, future, city, source)
                 scenario.validate()
@@ -399,7 +465,7 @@ class TableSource:
             ids=np.array(track_names, dtype=object)[track_codes[o][split.group_starts]],
             object_type=_lookup(type_names, ObjectType)[type_codes[o][split.group_starts]],
             role=_lookup(role_names, TrackRole)[role_codes[o][split.group_starts]],
-            city=[city_names[c] if c >= 0 else "" for c in city_codes[o][split.group_starts]],
+            city=np.array([*city_names, ""], dtype=object)[city_codes[o][split.group_starts]],
             timestep=ts[o].astype(np.int32),
             xy=np.stack([_float(table, "x", np.float64, n)[o], _float(table, "y", np.float64, n)[o]], axis=1),
             heading=_float(table, "heading", np.float32, n)[o],
@@ -450,6 +516,7 @@ class TableSource:
             split=split,
             unknown_policy=self._unknown_policy,
             unknown=unknown,
+            any_unknown=bool(unknown.any()),
             kind_code=group_codes,
             kind_names=tuple(kind_names),
             ids=pid[o][g],
@@ -466,8 +533,7 @@ class TableSource:
 def _group_range(split: _Split, i: int) -> tuple[int, int, int, int]:
     """(first row, end row, first group, end group) of requested key ``i``."""
     r0, r1 = int(split.key_bounds[i]), int(split.key_bounds[i + 1])
-    g0, g1 = np.searchsorted(split.group_starts, [r0, r1])
-    return r0, r1, int(g0), int(g1)
+    return r0, r1, split.key_groups[i], split.key_groups[i + 1]
 
 
 @dataclass(frozen=True)
@@ -477,7 +543,7 @@ class _TrackPart:
     ids: npt.NDArray[np.object_]
     object_type: npt.NDArray[np.int8]
     role: npt.NDArray[np.int8]
-    city: list[str | None]
+    city: npt.NDArray[np.object_]
     timestep: npt.NDArray[np.int32]
     xy: npt.NDArray[np.float64]
     heading: npt.NDArray[np.float32]
@@ -494,7 +560,7 @@ class _TrackPart:
             )
         offsets = np.append(self.split.group_starts[g0:g1], r1) - r0
         tracks = Tracks(
-            ids=tuple(str(t) for t in self.ids[g0:g1]),
+            ids=tuple(self.ids[g0:g1].tolist()),
             object_type=self.object_type[g0:g1],
             role=self.role[g0:g1],
             offsets=offsets.astype(np.int64),
@@ -513,6 +579,7 @@ class _MapPart:
     split: _Split
     unknown_policy: UnknownKindPolicy
     unknown: npt.NDArray[np.bool_]  # per polyline: its kind is not a PolylineKind, or null
+    any_unknown: bool
     kind_code: npt.NDArray[np.int64]  # per polyline: index of its kind in kind_names, -1 for null
     kind_names: tuple[str | None, ...]
     ids: npt.NDArray[np.int64]
@@ -551,7 +618,7 @@ class _MapPart:
             has_traffic_control=self.has_traffic_control[g0:g1],
             is_intersection=self.is_intersection[g0:g1],
             speed_limit=self.speed_limit[g0:g1],
-            mark_type=tuple(str(m) for m in self.mark_type[g0:g1]),
+            mark_type=tuple(self.mark_type[g0:g1].tolist()),
         )
         return _drop_polylines(lines, unknown) if self.unknown_policy == DROP and unknown.any() else lines
 

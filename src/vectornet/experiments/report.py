@@ -48,6 +48,8 @@ ABLATIONS_JSON: Final = "ablations.json"
 FLOPS_JSON: Final = "flops.json"
 # Written by examples/compare_maps.py: how much of a reference map a dataset's own map holds.
 MAP_COVERAGE_JSON: Final = "{dataset}-map-completeness.json"
+MULTIMODAL_JSON: Final = "{dataset}-val-vectornet-k6.json"
+_K6_KEYS: Final = ("minADE@6", "minFDE@6", "MR@6", "brier-minFDE@6", "DE@3s")
 STRONG_GAIN: Final = 0.10  # "helps a lot": at least a 10% lower DE@3s
 
 
@@ -463,6 +465,43 @@ def map_coverage_lines(results_dir: Path, datasets: Sequence[str]) -> list[str]:
     return ["## The map the numbers were measured with", "", *lines, ""] if lines else []
 
 
+def _cells(metrics: Mapping[str, float], keys: Sequence[str]) -> str:
+    return " | ".join(f"{metrics[k]:.3f}" if k in metrics else "—" for k in keys)
+
+
+def multimodal_lines(results_dir: Path, datasets: Sequence[str]) -> list[str]:
+    """The K=6 table of each dataset with a ``<dataset>-val-vectornet-k6.json``: ours, our baselines, published rows.
+
+    Constant velocity predicts one trajectory, so its @6 cells are its K=1 errors (ADE, DE at the horizon).
+    """
+    lines: list[str] = []
+    header = ["| method | " + " | ".join(_K6_KEYS) + " | data |", "|---|" + "---:|" * len(_K6_KEYS) + "---|"]
+    for d in datasets:
+        path = results_dir / MULTIMODAL_JSON.format(dataset=d)
+        if not path.is_file():
+            continue
+        m = read_json(path)
+        rows = []
+        for name, group in m["groups"].items():
+            for run in group["runs"]:
+                rows.append(f"| VectorNet, six modes ({name}, seed {run['seed']}, {run['checkpoint']} of epoch "
+                            f"{run['checkpoint_epoch']}) | {_cells(run['metrics'], _K6_KEYS)} | ours |")
+        for name, metrics in m.get("baselines", {}).get("methods", {}).items():
+            single = {"minADE@6": metrics["ADE"], "minFDE@6": metrics["DE@3s"], **metrics}
+            rows.append(f"| {name} | {_cells(single, _K6_KEYS)} | ours |")
+        published = m.get("published", {})
+        for name, metrics in published.get("methods", {}).items():
+            rows.append(f"| {name} (published) | {_cells(metrics, _K6_KEYS)} | full data |")
+        commands = list(m.get("provenance", {}).get("commands", []))
+        lines += [f"### {DATASET_LABELS.get(d, d)}", "", *header, *rows, "",
+                  f"From `{os.path.relpath(path, results_dir.parent)}`; made by "
+                  + "; ".join(f"`{c}`" for c in commands) + ". " + m.get("baselines", {}).get("note", "") + ".",
+                  ""]
+        if published:
+            lines += [f"Published rows ({published.get('source', '')}): {published.get('note', '')}.", ""]
+    return ["## K=6: multi-modal forecasting", "", *lines] if lines else []
+
+
 def render_report(results_dir: Path, doc_path: Path, datasets: Sequence[str], *, command: str = "") -> str:
     """Write the markdown report from the results files (and the curve PNGs beside them); returns the text."""
     datasets = list(dict.fromkeys(datasets))
@@ -505,6 +544,7 @@ def render_report(results_dir: Path, doc_path: Path, datasets: Sequence[str], *,
               "(Tables 1, 2 and 4), the in-house column from Tables 1 and 2.", ""]
     for d in present:
         lines += [f"### {DATASET_LABELS.get(d, d)}", "", table5(results, d), ""]
+    lines += multimodal_lines(results_dir, present)
     lines += ["## Table 1: ConvNet resolution, kernel and crop", "", table1(results, present), "",
               "## Table 2: VectorNet context and node completion", "", table2(results, present), "",
               "## Table 3: VectorNet depth and width", "", table3(results, present), ""]

@@ -43,7 +43,9 @@ class TrajectoryDecoder(nn.Module):
             ``(positions [B, K, T, 2], log_scale [B, K, T], mode_logits [B, K])``; with one mode the logit is 0.
         """
         b, k, t = features.shape[0], self.modes, self.future_steps
-        out = self.mlp(features)
+        # Under bfloat16 autocast the linear layer's output is bfloat16; summed in it, a position 30 m out would be
+        # a multiple of 0.125 m. The positions, scales and logits are therefore formed in float32.
+        out = self.mlp(features).float()
         steps = out[:, : k * t * _PER_STEP].view(b, k, t, _PER_STEP)
         positions = torch.cumsum(steps[..., :2], dim=2)
         log_scale = steps[..., 2].clamp(min=LOG_SCALE_MIN)

@@ -43,7 +43,7 @@ class SceneLayout:
     @staticmethod
     def build(polyline_scene: torch.Tensor, polyline_offsets: torch.Tensor) -> SceneLayout:
         """Layout of a batch from its ``polyline_scene`` and ``polyline_offsets``."""
-        counts = polyline_offsets[1:] - polyline_offsets[:-1]
+        counts = torch.diff(polyline_offsets)
         # No int(): under torch.export both are symbolic sizes (pmax a data-dependent one), and int() would bake in
         # the example batch's values; eagerly they are plain ints already.
         num_scenes = counts.shape[0]
@@ -58,11 +58,12 @@ class SceneLayout:
 class QueryLayout:
     """The query rows of the last layer, scattered per scene into ``[B, Qmax]``.
 
-    ``rows is None`` means every polyline (then ``flat`` is the scene layout's).
+    ``rows is None`` means every polyline (then ``flat`` is the scene layout's); ``flat is None`` means one query
+    per scene in scene order, which is the ``[B, 1]`` layout already (no scatter, no gather back).
     """
 
     rows: torch.Tensor | None  # [R] global polyline indices
-    flat: torch.Tensor  # [R] int64, scene * Qmax + position among the scene's queries
+    flat: torch.Tensor | None  # [R] int64, scene * Qmax + position among the scene's queries
     max_queries: int
 
     @staticmethod
@@ -73,8 +74,7 @@ class QueryLayout:
     @staticmethod
     def targets(target_polyline: torch.Tensor) -> QueryLayout:
         """One query per scene, its target (``target_polyline`` is in scene order)."""
-        flat = torch.arange(target_polyline.shape[0], device=target_polyline.device)
-        return QueryLayout(target_polyline, flat, 1)
+        return QueryLayout(target_polyline, None, 1)
 
     @staticmethod
     def of_rows(rows: torch.Tensor, polyline_scene: torch.Tensor, num_scenes: int) -> QueryLayout:
@@ -131,7 +131,9 @@ class AttentionLayer(nn.Module):
         keys, values = kv_pad.view(b, pmax, 2, h, d).permute(2, 0, 3, 1, 4).unbind(0)  # [B, h, Pmax, d] each
         q = self.query(x if queries.rows is None else x.index_select(0, queries.rows))
         qmax = queries.max_queries
-        q_pad = q.new_zeros(b * qmax, self.width).index_copy_(0, queries.flat, q).view(b, qmax, h, d).transpose(1, 2)
+        if queries.flat is not None:
+            q = q.new_zeros(b * qmax, self.width).index_copy_(0, queries.flat, q)
+        q_pad = q.view(b, qmax, h, d).transpose(1, 2)
         logits = torch.matmul(q_pad, keys.transpose(-1, -2))  # [B, h, Qmax, Pmax]
         if self.scale != 1.0:
             logits = logits * self.scale
@@ -141,6 +143,8 @@ class AttentionLayer(nn.Module):
         weights = torch.softmax(logits, dim=-1)
         out = torch.matmul(weights, values).transpose(1, 2).reshape(b * qmax, self.width)
         mean_weights = (weights.mean(1) if h > 1 else weights.squeeze(1)).reshape(b * qmax, pmax)
+        if queries.flat is None:
+            return out, mean_weights
         return out.index_select(0, queries.flat), mean_weights.index_select(0, queries.flat)
 
 

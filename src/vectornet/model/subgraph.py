@@ -20,46 +20,83 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils import flop_counter
+
+# torch's FLOP counter (the benchmarks' FLOP figures) knows addmm but not its in-place form, which the layers use.
+if torch.ops.aten.addmm_ not in flop_counter.flop_registry:
+    _count_addmm = flop_counter.flop_registry[torch.ops.aten.addmm]
+    flop_counter.register_flop_formula(torch.ops.aten.addmm_, get_raw=True)(_count_addmm)
 
 
-class _MaxPool(torch.autograd.Function):
-    """Scatter max-pool whose backward routes each polyline's gradient to the nodes that attain its max.
+def _scatter_max(nodes: torch.Tensor, index: torch.Tensor, num_polylines: int) -> torch.Tensor:
+    """``[num_polylines, D]`` per-polyline maxima of ``[V, D]`` nodes; ``index`` is ``[V, D]``, a polyline per row.
 
-    PyTorch's own ``amax`` backward splits the gradient evenly among ties, which costs a gather, an equality, a
-    tie count (scatter_add) and a division over all ``[V, D]`` nodes, most of a training step here. Ties only
-    happen at 0 after the ReLU (where the ReLU's backward zeroes them anyway) or with probability ~0 otherwise, so
-    giving every attaining node the full gradient is the same gradient at a fraction of the cost.
+    Only a polyline's own vectors take part (``include_self=False``, also the faster CPU kernel here), so no
+    value leaks across polylines; a polyline without vectors pools to zeros.
+    """
+    return nodes.new_zeros(num_polylines, nodes.shape[1]).scatter_reduce_(0, index, nodes, "amax", include_self=False)
+
+
+class _ReluMaxPool(torch.autograd.Function):
+    """In-place ReLU then the per-polyline scatter max-pool, with one backward for both.
+
+    Backward routes each polyline's gradient to the nodes that attain its max. PyTorch's own ``amax`` backward
+    splits the gradient evenly among ties, which costs a gather, an equality, a tie count (scatter_add) and a
+    division over all ``[V, D]`` nodes. Ties only happen at 0 (where the ReLU's backward zeroes the gradient) or
+    with probability ~0 otherwise, so giving every attaining node the full gradient is the same gradient at a
+    fraction of the cost. Fusing the ReLU also lets the two gradients of the node features (from the pool and
+    from the next layer) be summed and masked in two passes, and spares the last layer the ReLU's backward: a
+    node attains a positive max only if it is positive, and where the max is 0 the gradient is dropped at the
+    polyline, before it is spread over the nodes.
     """
 
     @staticmethod
     def forward(  # type: ignore[override]
-        ctx: torch.autograd.function.FunctionCtx, nodes: torch.Tensor, vector_polyline: torch.Tensor, size: int
-    ) -> torch.Tensor:
-        index = vector_polyline.unsqueeze(1).expand_as(nodes)
-        out = nodes.new_zeros(size, nodes.shape[1]).scatter_reduce_(0, index, nodes, "amax", include_self=False)
-        ctx.save_for_backward(nodes, vector_polyline, out)
-        return out
+        ctx: torch.autograd.function.FunctionCtx, x: torch.Tensor, vector_polyline: torch.Tensor,
+        index: torch.Tensor, num_polylines: int,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        out = x.relu_()
+        pooled = _scatter_max(out, index, num_polylines)
+        ctx.mark_dirty(out)
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(out, vector_polyline, pooled)
+        return out, pooled
 
     @staticmethod
     def backward(  # type: ignore[override]
-        ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor
-    ) -> tuple[torch.Tensor, None, None]:
-        nodes, vector_polyline, out = ctx.saved_tensors  # type: ignore[attr-defined]
+        ctx: torch.autograd.function.FunctionCtx, grad_out: torch.Tensor | None, grad_pooled: torch.Tensor | None
+    ) -> tuple[torch.Tensor | None, None, None, None]:
+        out, vector_polyline, pooled = ctx.saved_tensors  # type: ignore[attr-defined]
+        if grad_pooled is None:  # only the node features were used
+            grad = None if grad_out is None else torch.ops.aten.threshold_backward(grad_out, out, 0.0)
+            return grad, None, None, None
         # The comparison is written as floats into the gathered maxima: multiplying by a bool mask instead
         # promotes it element by element, a slow path on CPU.
-        attains = out.index_select(0, vector_polyline)
-        torch.eq(nodes, attains, out=attains)
-        return grad.index_select(0, vector_polyline).mul_(attains), None, None
+        attains = pooled.index_select(0, vector_polyline)
+        torch.eq(out, attains, out=attains)
+        if grad_out is None:
+            spread = grad_pooled.mul(pooled > 0).index_select(0, vector_polyline)
+            return spread.mul_(attains), None, None, None
+        total = torch.addcmul(grad_out, grad_pooled.index_select(0, vector_polyline), attains, out=attains)
+        return torch.ops.aten.threshold_backward(total, out, 0.0), None, None, None
 
 
-def max_pool(node_features: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int) -> torch.Tensor:
-    """Max-pool ``[V, D]`` node features into ``[num_polylines, D]`` with one scatter (no padding, no loop).
+def relu_max_pool(
+    x: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int, index: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(relu(x), per-polyline max of relu(x))`` for ``[V, D]`` pre-activations, ReLU in place.
 
-    Only a polyline's own vectors take part (``include_self=False``), so no value leaks across polylines; a
-    polyline without vectors pools to zeros.
+    One scatter (no padding, no loop); only a polyline's own vectors take part, and a polyline without vectors
+    pools to zeros. ``index`` is ``vector_polyline`` expanded to ``[V, D]`` (made here when not given). Without
+    autograd (inference, export) it is two plain ops.
     """
-    out: torch.Tensor = _MaxPool.apply(node_features, vector_polyline, num_polylines)  # type: ignore[no-untyped-call]
-    return out
+    if index is None:
+        index = vector_polyline.unsqueeze(1).expand_as(x)
+    if torch.is_grad_enabled() and x.requires_grad:
+        out, pooled = _ReluMaxPool.apply(x, vector_polyline, index, num_polylines)  # type: ignore[no-untyped-call]
+        return out, pooled
+    out = x.relu_()
+    return out, _scatter_max(out, index, num_polylines)
 
 
 class SubgraphLayer(nn.Module):
@@ -78,20 +115,26 @@ class SubgraphLayer(nn.Module):
         self.norm = nn.LayerNorm(hidden)
 
     def forward(
-        self, h: torch.Tensor, pooled: torch.Tensor | None, vector_polyline: torch.Tensor, num_polylines: int
+        self, h: torch.Tensor, pooled: torch.Tensor | None, vector_polyline: torch.Tensor, num_polylines: int,
+        index: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(node features [V, hidden], pooled features [num_polylines, hidden])`` of this layer."""
+        """``(node features [V, hidden], pooled features [num_polylines, hidden])`` of this layer.
+
+        ``index`` is ``vector_polyline`` expanded to ``[V, hidden]``, shared by the layers of a subgraph.
+        """
         weight, bias = self.linear.weight, self.linear.bias
         if pooled is None:
             z = self.linear(h)
         else:
             per_polyline = torch.addmm(bias, pooled, weight[:, self.node_width :].t())
-            # A plain GEMM then an in-place add of the gathered polyline half: addmm with the gathered tensor as
-            # its input would first copy it into the output, one more pass over [V, hidden].
-            z = torch.mm(h, weight[:, : self.node_width].t()).add_(per_polyline.index_select(0, vector_polyline))
-        # In-place ReLU is safe: layer_norm saves its input and statistics for backward, not its output.
-        out = F.layer_norm(z, self.norm.normalized_shape, self.norm.weight, self.norm.bias, self.norm.eps).relu_()
-        return out, max_pool(out, vector_polyline, num_polylines)
+            # The GEMM accumulates into the gathered polyline half in place: a separate add would be one more
+            # pass over [V, hidden], and an out-of-place addmm one more copy. Autocast leaves in-place ops alone,
+            # so the operands take the polyline half's dtype (bfloat16 under autocast, else a no-op).
+            z = per_polyline.index_select(0, vector_polyline)
+            z.addmm_(h.to(z.dtype), weight[:, : self.node_width].t().to(z.dtype))
+        # The in-place ReLU is safe: layer_norm saves its input and statistics for backward, not its output.
+        normed = F.layer_norm(z, self.norm.normalized_shape, self.norm.weight, self.norm.bias, self.norm.eps)
+        return relu_max_pool(normed, vector_polyline, num_polylines, index)
 
 
 class PolylineSubgraph(nn.Module):
@@ -114,8 +157,9 @@ class PolylineSubgraph(nn.Module):
 
     def forward(self, vectors: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int) -> torch.Tensor:
         """Encode ``[V, in_features]`` vectors into ``[num_polylines, hidden]`` polyline features."""
-        h, pooled = self.layers[0](vectors, None, vector_polyline, num_polylines)
+        index = vector_polyline.unsqueeze(1).expand(-1, self.hidden)
+        h, pooled = self.layers[0](vectors, None, vector_polyline, num_polylines, index)
         for layer in self.layers[1:]:
-            h, pooled = layer(h, pooled, vector_polyline, num_polylines)
+            h, pooled = layer(h, pooled, vector_polyline, num_polylines, index)
         polylines: torch.Tensor = pooled
         return polylines

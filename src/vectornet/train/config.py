@@ -24,6 +24,8 @@ import yaml
 from vectornet.vectorize.config import VectorizeConfig
 
 DeviceName = Literal["auto", "cpu", "cuda"]
+# fp32, or bf16: the model under bfloat16 autocast (vectornet.train.evaluate.precision_autocast).
+Precision = Literal["fp32", "bf16"]
 SECTIONS: Final = ("data", "model", "train")
 DEFAULT_CONFIG_RESOURCE: Final = "default.yaml"
 logger = logging.getLogger(__name__)
@@ -108,6 +110,9 @@ class TrainConfig:
             weights with this decay per step (warmed up as ``min(decay, (1 + n) / (10 + n))``); 0 disables it.
         seed: seed of the model initialisation, the data order and the node-completion masks.
         device: "auto" (CUDA when available), "cpu" or "cuda".
+        precision: "fp32", or "bf16": the forward pass and the loss (training and validation) under bfloat16
+            autocast on the run's device type (CPU or CUDA); the weights, the gradients, the optimiser, the
+            loss's NLL and the metrics stay float32.
         prefetch: gather the next batch in a background thread while the current one trains.
         tensorboard: write TensorBoard logs when torch.utils.tensorboard is importable.
         progress: show a tqdm progress bar.
@@ -130,6 +135,7 @@ class TrainConfig:
     ema_decay: float = 0.0
     seed: int = 0
     device: DeviceName = "auto"
+    precision: Precision = "fp32"
     prefetch: bool = True
     tensorboard: bool = True
     progress: bool = True
@@ -143,6 +149,9 @@ class TrainConfig:
             raise ConfigError(f"train.ema_decay must be in [0, 1), got {self.ema_decay}")
         if not 0.0 <= self.nll_beta <= 1.0:
             raise ConfigError(f"train.nll_beta must be in [0, 1], got {self.nll_beta}")
+        if self.precision not in typing.get_args(Precision):
+            raise ConfigError(f"train.precision must be one of {list(typing.get_args(Precision))}, got "
+                              f"{self.precision!r}")
 
 
 @dataclass(frozen=True)

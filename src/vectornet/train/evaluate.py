@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import typing
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Final, NamedTuple
@@ -17,18 +18,36 @@ import numpy.typing as npt
 import pyarrow as pa
 import torch
 
+from vectornet.cpu import BusyCores, retain_freed_memory, threads_for, torch_threads
 from vectornet.data.protocol import sampling_rate
 from vectornet.data.sample import Batch, to_map_frame
+from vectornet.train.config import Precision
 
 # minFDE@1 is the final displacement at the horizon (3 s on Argoverse 1, 6 s on Argoverse 2) of the top mode.
 HEADLINE_KEYS: Final = ("ADE", "DE@1s", "DE@2s", "DE@3s", "minFDE@1")
-# Inference precisions: "bf16" runs the model under torch.autocast (matmuls in bfloat16, reductions and the
-# outputs in float32). Its speed-up depends on the CPU and threads, and on Argoverse 1 val it moved DE@3s by
-# 5 mm (docs/training.md). Training always runs in float32.
-PRECISIONS: Final = ("fp32", "bf16")
+# Precisions of inference (--precision) and training (train.precision): "bf16" runs the model under
+# torch.autocast (matmuls in bfloat16; the decoder's outputs, the loss and the metrics in float32). Its speed-up
+# depends on the CPU and threads, and on Argoverse 1 val it moved DE@3s by 5 mm (docs/training.md).
+PRECISIONS: Final[tuple[str, ...]] = typing.get_args(Precision)
 # brier-minFDE@6 is Argoverse 2's ranking metric (minFDE@6 plus the Brier score of the chosen mode; metrics.py).
 MULTIMODAL_KEYS: Final = ("minADE@6", "minFDE@6", "MR@6", "brier-minFDE@6")
 CONSTANT_VELOCITY: Final = "constant_velocity"
+
+
+def check_precision(precision: str) -> None:
+    """Raise ValueError naming ``precision`` unless it is one of :data:`PRECISIONS`."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+
+
+def precision_autocast(device: torch.device, precision: str) -> torch.autocast:
+    """The autocast context of ``precision`` for ``device``'s type (cpu, cuda): bfloat16 for "bf16", off for "fp32".
+
+    Parameters stay float32 and only autocast's lower-precision ops (matmuls, linear layers) run in bfloat16, so
+    training needs no gradient scaler: bfloat16 has float32's exponent range.
+    """
+    check_precision(precision)
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 def iter_batches(store: Any, batch_size: int, indices: npt.NDArray[np.int64] | None = None) -> Iterator[Batch]:
@@ -53,16 +72,27 @@ def predict_batches(
 
 @torch.no_grad()
 def run_model(
-    model: torch.nn.Module, batches: Iterable[Batch], *, device: torch.device, precision: str = "fp32"
+    model: torch.nn.Module, batches: Iterable[Batch], *, device: torch.device, precision: str = "fp32",
+    busy: BusyCores | None = None,
 ) -> Iterator[tuple[Batch, Any]]:
-    """Run ``model`` in eval mode on each batch at ``precision``; yields (CPU batch, CPU float32 prediction) pairs."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    """Run ``model`` in eval mode on each batch at ``precision``; yields (CPU batch, CPU float32 prediction) pairs.
+
+    On the CPU each batch runs on the threads :func:`vectornet.cpu.threads_for` picks (one for a small batch, at
+    most torch's current count, fewer while other processes keep cores busy: ``busy``, a fresh
+    :class:`~vectornet.cpu.BusyCores` by default), and the process keeps freed memory for the next batch.
+    """
+    check_precision(precision)
     was_training = model.training
     model.eval()
+    max_threads = torch.get_num_threads()
+    on_cpu = device.type == "cpu"
+    if on_cpu:
+        retain_freed_memory()
+        busy = busy if busy is not None else BusyCores()
     try:
         for batch in batches:
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            threads = threads_for(batch.vectors.shape[0], max_threads, busy.update()) if busy else max_threads
+            with precision_autocast(device, precision), torch_threads(threads):
                 pred = model(batch.to(device))
             yield batch, _prediction_to_cpu(pred)
     finally:

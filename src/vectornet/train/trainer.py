@@ -16,13 +16,14 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 import torch
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from vectornet.cpu import retain_freed_memory
 from vectornet.data.augment import mirror_scenes, random_flips
 from vectornet.data.protocol import (
     CHECKPOINT_KEY,
@@ -32,6 +33,7 @@ from vectornet.data.protocol import (
     check_store,
     recorded_protocol,
 )
+from vectornet.data.sample import Batch
 from vectornet.train.checkpoint import (
     check_checkpoint_data,
     check_model_config,
@@ -39,7 +41,7 @@ from vectornet.train.checkpoint import (
     load_model_state,
     save_checkpoint,
 )
-from vectornet.train.config import RunConfig
+from vectornet.train.config import RunConfig, TrainConfig
 from vectornet.train.data import EpochOrder, augment_seed, prefetch_batches, rank_steps, step_seed
 from vectornet.train.distributed import (
     DistContext,
@@ -49,12 +51,17 @@ from vectornet.train.distributed import (
     resolve_device,
     shutdown_distributed,
 )
-from vectornet.train.evaluate import HEADLINE_KEYS, MULTIMODAL_KEYS, evaluate_model
+from vectornet.train.evaluate import HEADLINE_KEYS, MULTIMODAL_KEYS, evaluate_model, precision_autocast
+
+if TYPE_CHECKING:
+    from vectornet.losses import LossOutput
 
 LAST: Final = "last.pt"
 BEST: Final = "best.pt"
 METRICS_CSV: Final = "metrics.csv"
 SELECTION_METRIC: Final = "DE@3s"
+# A multi-modal model is selected as the benchmarks rank it, by its best mode, not by its most likely one.
+MULTIMODAL_SELECTION_METRIC: Final = "minFDE@6"
 # With a weight average, "model" holds the averaged weights (what was validated and what evaluate/predict load)
 # and this key the optimiser's own weights, which a resumed run continues from.
 TRAINED_WEIGHTS: Final = "trained_model"
@@ -167,16 +174,50 @@ def _reduce_metrics(metrics: dict[str, float], keys: list[str], ctx: DistContext
     return out
 
 
+def selection_metric(modes: int) -> str:
+    """The validation metric whose lowest value makes ``best.pt``, for a model of ``modes`` modes."""
+    return MULTIMODAL_SELECTION_METRIC if modes >= 6 else SELECTION_METRIC
+
+
 def validate(
     model: torch.nn.Module, store: Any, config: RunConfig, device: torch.device, ctx: DistContext
 ) -> dict[str, float]:
     """Validation metrics over all ranks (each rank evaluates a disjoint slice)."""
     indices = np.arange(len(store), dtype=np.int64)[ctx.rank :: ctx.world_size]
     acc = evaluate_model(model, store, batch_size=config.train.eval_batch_size, device=device,
-                         hz=config.data.hz, indices=indices)
+                         hz=config.data.hz, indices=indices, precision=config.train.precision)
     metrics = acc.compute() if indices.size else {}
     keys = [*HEADLINE_KEYS, *(MULTIMODAL_KEYS if int(config.model_config().modes) >= 6 else ())]
     return _reduce_metrics(metrics, keys, ctx)
+
+
+def optimizer_step(
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: Batch,
+    mask: torch.Tensor | None,
+    tc: TrainConfig,
+    device: torch.device,
+    *,
+    forward: torch.nn.Module | None = None,
+) -> LossOutput:
+    """One training step on ``batch`` (on ``device``): forward and loss at ``tc.precision``, backward, clip, step.
+
+    ``forward`` is the module called on the batch (the DDP wrapper of ``model`` in a distributed run; ``model``
+    itself by default); ``model``'s parameters are the ones clipped.
+    """
+    from vectornet.losses import vectornet_loss
+
+    # Backward runs outside autocast: it replays each op in the dtype its forward used.
+    with precision_autocast(device, tc.precision):
+        loss = vectornet_loss((forward or model)(batch, mask), batch, alpha=tc.alpha, nll_beta=tc.nll_beta,
+                              nll=tc.traj_nll)
+    optimizer.zero_grad(set_to_none=True)
+    torch.autograd.backward(loss.total)
+    if tc.grad_clip is not None:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+    optimizer.step()
+    return loss
 
 
 def data_protocol(train_store: Any, val_store: Any | None) -> DataProtocol | None:
@@ -213,7 +254,7 @@ def train(
 
     Args:
         config: the resolved run configuration (saved as ``config.yaml``/``config.json`` in ``run_dir``).
-        run_dir: output folder: ``last.pt`` every epoch, ``best.pt`` (lowest validation DE@3s),
+        run_dir: output folder: ``last.pt`` every epoch, ``best.pt`` (lowest validation DE@3s; minFDE@6 with 6 modes),
             ``metrics.csv`` and ``tensorboard/``.
         train_store: training samples; None builds them from ``config.data``.
         val_store: validation samples; None builds them from ``config.data`` (or trains without).
@@ -226,7 +267,6 @@ def train(
         CheckpointError: when resuming from a missing, corrupted or mismatched checkpoint.
         ValueError: when there is no training sample.
     """
-    from vectornet.losses import vectornet_loss
     from vectornet.model.vectornet import VectorNet
 
     out = Path(run_dir)
@@ -253,6 +293,9 @@ def train(
         device = resolve_device(tc.device, ctx)
         if tc.num_threads is not None:
             torch.set_num_threads(tc.num_threads)
+        if device.type == "cpu":
+            # Each step's activations are reused instead of faulted back in page by page (vectornet.cpu).
+            retain_freed_memory()
         model_config = config.model_config()
         torch.manual_seed(tc.seed)
         model = VectorNet(model_config).to(device)
@@ -261,6 +304,7 @@ def train(
         optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=tc.lr_decay_every, gamma=tc.lr_decay)
         start_epoch, best = 0, math.inf
+        selection = selection_metric(int(model_config.modes))
         if resume:
             last = out / LAST
             state = load_checkpoint(last)
@@ -273,6 +317,11 @@ def train(
             optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
             start_epoch, best = int(state["epoch"]), float(state["best_metric"])
+            if state.get("best_metric_name", SELECTION_METRIC) != selection:
+                # The best so far was chosen by another metric: the next validation starts the count again.
+                logger.warning("%s: best.pt was chosen by %s; from now on by %s", last,
+                               state.get("best_metric_name", SELECTION_METRIC), selection)
+                best = math.inf
             _set_rng_state(state["rng"])
             logger.info("resuming %s at epoch %d", last, start_epoch)
         if ctx.is_main:
@@ -304,14 +353,7 @@ def train(
                     if tc.mirror_prob > 0.0:
                         gen = torch.Generator().manual_seed(augment_seed(tc.seed, epoch, step, ctx.rank))
                         batch = mirror_scenes(batch, random_flips(batch.num_scenes, tc.mirror_prob, gen))
-                    batch = batch.to(device)
-                    loss = vectornet_loss(ddp(batch, mask), batch, alpha=tc.alpha, nll_beta=tc.nll_beta,
-                                          nll=tc.traj_nll)
-                    optimizer.zero_grad(set_to_none=True)
-                    torch.autograd.backward(loss.total)
-                    if tc.grad_clip is not None:
-                        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-                    optimizer.step()
+                    loss = optimizer_step(model, optimizer, batch.to(device), mask, tc, device, forward=ddp)
                     if average is not None:
                         average.update(model)
                     sums += torch.stack([loss.total.detach(), loss.traj.detach(), loss.node.detach()]).double()
@@ -336,8 +378,8 @@ def train(
                 if val_store is not None:
                     val = validate(evaluated, val_store, config, device, ctx)
                     row.update({f"val_{k}": v for k, v in val.items()})
-                    if val[SELECTION_METRIC] < best:
-                        best, improved = val[SELECTION_METRIC], True
+                    if val[selection] < best:
+                        best, improved = val[selection], True
                 row["seconds"] = time.perf_counter() - epoch_start
                 history.append(row)
                 if ctx.is_main and logs is not None:
@@ -348,6 +390,7 @@ def train(
                         "scheduler": scheduler.state_dict(),
                         "epoch": epoch + 1,
                         "best_metric": best,
+                        "best_metric_name": selection,
                         "rng": _rng_state(),
                         "run_config": config.to_dict(),
                         "metrics": {k: float(v) for k, v in row.items()},

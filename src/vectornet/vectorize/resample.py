@@ -23,7 +23,7 @@ _LENGTH_EPS: Final = 1e-6
 def offsets_from_counts(counts: I64) -> I64:
     """Exclusive prefix sum with a leading 0: ``counts`` -> ``offsets`` of length ``len(counts) + 1``."""
     out = np.zeros(counts.size + 1, dtype=np.int64)
-    np.cumsum(counts, out=out[1:])
+    counts.cumsum(out=out[1:])
     return out
 
 
@@ -56,7 +56,9 @@ def close_polygons(xy: F64, offsets: I64, closed: B8) -> tuple[F64, I64]:
     return new_xy, offsets_from_counts(counts + need)
 
 
-def resample_polylines(xy: F64, offsets: I64, spacing: float, closed: B8 | None = None) -> tuple[F64, I64]:
+def resample_polylines(
+    xy: F64, offsets: I64, spacing: float, closed: B8 | None = None, groups: I64 | None = None
+) -> tuple[F64, I64]:
     """Resample polylines at a uniform arc-length spacing, keeping each start and end point.
 
     Points lie at arc lengths ``0, spacing, 2 * spacing, ...`` along each polyline, followed by its
@@ -69,6 +71,9 @@ def resample_polylines(xy: F64, offsets: I64, spacing: float, closed: B8 | None 
         offsets: ``[P + 1]`` point offsets (polyline ``k`` is ``xy[offsets[k]:offsets[k + 1]]``).
         spacing: distance between consecutive key points, > 0.
         closed: ``[P]`` which polylines are polygons; None means none.
+        groups: ``[G + 1]`` polyline offsets of groups (group ``g`` is polylines ``groups[g]:groups[g + 1]``),
+            e.g. the maps of many scenes: the result is then, bit for bit, the concatenation of one call per
+            group. None: one group.
 
     Returns:
         ``(points [M, 2], offsets [P + 1])`` of the resampled polylines, in the same polyline order.
@@ -79,46 +84,67 @@ def resample_polylines(xy: F64, offsets: I64, spacing: float, closed: B8 | None 
     offsets = np.asarray(offsets, dtype=np.int64)
     if closed is not None:
         xy, offsets = close_polygons(xy, offsets, np.asarray(closed, dtype=np.bool_))
-    counts = np.diff(offsets)
-    num_poly = counts.size
-    if xy.shape[0] == 0:
-        return np.zeros((0, 2), np.float64), np.zeros(num_poly + 1, np.int64)
+    num_points = xy.shape[0]
+    if num_points == 0:
+        return np.zeros((0, 2), np.float64), np.zeros(offsets.size, np.int64)
 
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    step = xy[1:] - xy[:-1]
+    # seg[k]: length of the segment from point k (0 after the last point); the norm's own arithmetic.
+    seg = np.zeros(num_points, dtype=np.float64)
+    seg[:-1] = np.sqrt(np.add.reduce(step * step, axis=1))
     # A unit gap between polylines keeps the flattened parameter strictly increasing across them, so one
     # searchsorted never lands a query of one polyline on a segment of another.
     boundary = offsets[1:-1] - 1
-    boundary = boundary[(boundary >= 0) & (boundary < seg.size)]
-    seg_param = seg.copy()
+    boundary = boundary[(boundary >= 0) & (boundary < num_points - 1)]
+    seg_param = seg[:-1].copy()
     seg_param[boundary] = 1.0
     seg[boundary] = 0.0
-    cum = np.concatenate([[0.0], np.cumsum(seg_param)])
+    group_bounds = offsets[groups] if groups is not None else np.array([0, num_points], dtype=np.int64)
+    group, cum = _group_cumsum(seg_param, group_bounds)
 
-    nonempty = counts > 0
-    first = np.minimum(offsets[:-1], xy.shape[0] - 1)
+    nonempty = offsets[1:] > offsets[:-1]
+    first = np.minimum(offsets[:-1], num_points - 1)
     last = np.maximum(offsets[1:] - 1, 0)
     start_param = cum[first]
     length = np.where(nonempty, cum[last] - start_param, 0.0)
     eps = _LENGTH_EPS * spacing
     has_length = length > eps
-    # Interior samples at j * spacing < length - eps; the end point is appended separately.
-    interior = np.where(has_length, np.ceil((length - eps) / spacing), 1.0).astype(np.int64)
-    interior = np.where(nonempty, interior, 0)
-    out_counts = interior + has_length
-    out_offsets = offsets_from_counts(out_counts)
+    # Interior samples at j * spacing < length - eps (one for a single point); the end point is appended separately.
+    interior = np.where(has_length, np.ceil((length - eps) / spacing), nonempty).astype(np.int64)
+    out_offsets = offsets_from_counts(interior + has_length)
 
     poly, j = ragged_arange(interior)
     query = start_param[poly] + j * spacing
-    idx = np.searchsorted(cum, query, side="right") - 1
-    # Queries sit inside their polyline, so idx is its last point only for single-point polylines.
-    idx = np.clip(idx, first[poly], last[poly])
-    nxt = np.minimum(idx + 1, last[poly])
-    seg_len = np.where(nxt > idx, np.append(seg, 0.0)[idx], 0.0)
+    lo, hi = first[poly], last[poly]
+    # The parameter restarts at 0 in every group: searched as (group, parameter) pairs, in lexicographic order,
+    # which complex numbers compare in. Queries sit inside their polyline, so idx is its last point only for
+    # single-point polylines.
+    key = np.empty(num_points, dtype=np.complex128)
+    key.real, key.imag = group, cum
+    wanted = np.empty(query.size, dtype=np.complex128)
+    wanted.real, wanted.imag = group[lo], query
+    idx = np.minimum(np.maximum(np.searchsorted(key, wanted, side="right") - 1, lo), hi)
+    nxt = np.minimum(idx + 1, hi)
+    seg_len = np.where(nxt > idx, seg[idx], 0.0)
     frac = np.divide(query - cum[idx], seg_len, out=np.zeros_like(query), where=seg_len > 0)
-    samples = xy[idx] + frac[:, None] * (xy[nxt] - xy[idx])
+    at = xy[idx]
+    samples = at + frac[:, None] * (xy[nxt] - at)
 
     out = np.empty((int(out_offsets[-1]), 2), dtype=np.float64)
     out[out_offsets[poly] + j] = samples
-    ends = np.flatnonzero(has_length)
-    out[out_offsets[ends] + interior[ends]] = xy[last[ends]]
+    out[out_offsets[1:][has_length] - 1] = xy[last[has_length]]
     return out, out_offsets
+
+
+def _group_cumsum(seg_param: F64, bounds: I64) -> tuple[F64, F64]:
+    """Group of every point and its parameter: the running sum of ``seg_param`` from 0 at its group's first point.
+
+    ``bounds`` ``[G + 1]`` are the groups' point offsets. Every group is summed in its own row of one padded
+    array, so each sum is the one a separate cumsum would give.
+    """
+    counts = bounds[1:] - bounds[:-1]
+    group, within = ragged_arange(counts)
+    padded = np.zeros((counts.size, int(counts.max()) if counts.size else 0), dtype=np.float64)
+    inner = np.flatnonzero(within > 0)
+    padded[group[inner], within[inner]] = seg_param[inner - 1]
+    return group.astype(np.float64), np.cumsum(padded, axis=1)[group, within]

@@ -9,6 +9,7 @@ once; the only Python loop is over the (few) targets of a scene.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +45,9 @@ B8 = npt.NDArray[np.bool_]
 
 _POLYGON_KINDS = np.array([k for k in PolylineKind if k.is_polygon], dtype=np.int8)
 _NUM_ATTRIBUTES = 5  # turn_left, turn_right, traffic_control, intersection, speed_limit
+# (target, point) pairs transformed at once by vectorize_scenarios: bounds its memory (~100 MB) at a size where
+# the per-call overhead of numpy is long amortised.
+_PAIRS_PER_BATCH = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -81,11 +85,22 @@ class _Polylines:
     def polyline_of_point(self) -> I64:
         return np.repeat(np.arange(self.num_polylines, dtype=np.int64), np.diff(self.offsets))
 
+    def take(self, chosen: I64) -> _Polylines:
+        """The chosen polylines, in the chosen order."""
+        rows, counts = _gather(self.offsets, chosen)
+        return _Polylines(
+            xy=self.xy[rows],
+            offsets=offsets_from_counts(counts),
+            time=self.time[rows],
+            category=self.category[chosen],
+            attributes=self.attributes[chosen],
+        )
+
     @staticmethod
     def concatenate(parts: list[_Polylines]) -> _Polylines:
         return _Polylines(
             xy=np.concatenate([p.xy for p in parts]),
-            offsets=offsets_from_counts(np.concatenate([np.diff(p.offsets) for p in parts])),
+            offsets=offsets_from_counts(np.concatenate([p.offsets[1:] - p.offsets[:-1] for p in parts])),
             time=np.concatenate([p.time for p in parts]),
             category=np.concatenate([p.category for p in parts]),
             attributes=np.concatenate([p.attributes for p in parts]),
@@ -108,17 +123,20 @@ def _window_of(scenario: Scenario, config: VectorizeConfig) -> _Window:
 def _dense_tracks(scenario: Scenario, window: _Window) -> tuple[F64, B8, F64]:
     """Positions ``[K, W, 2]``, validity ``[K, W]`` and source headings ``[K, W]`` over the window."""
     tracks = scenario.tracks
+    num, length = tracks.num_tracks, window.length
     step = tracks.timestep.astype(np.int64) - window.first
-    inside = (step >= 0) & (step < window.length)
-    rows = tracks.track_index[inside]
-    cols = step[inside]
-    xy = np.zeros((tracks.num_tracks, window.length, 2), dtype=np.float64)
-    valid = np.zeros((tracks.num_tracks, window.length), dtype=np.bool_)
-    heading = np.full((tracks.num_tracks, window.length), np.nan, dtype=np.float64)
-    xy[rows, cols] = tracks.xy[inside]
-    valid[rows, cols] = True
-    heading[rows, cols] = tracks.heading[inside]
-    return xy, valid, heading
+    cell = tracks.track_index * length + step
+    points, heading_in = tracks.xy, tracks.heading
+    inside = (step >= 0) & (step < length)
+    if not inside.all():
+        cell, points, heading_in = cell[inside], points[inside], heading_in[inside]
+    xy = np.zeros((num * length, 2), dtype=np.float64)
+    valid = np.zeros(num * length, dtype=np.bool_)
+    heading = np.full(num * length, np.nan, dtype=np.float64)
+    xy[cell] = points
+    valid[cell] = True
+    heading[cell] = heading_in
+    return xy.reshape(num, length, 2), valid.reshape(num, length), heading.reshape(num, length)
 
 
 def _select_targets(scenario: Scenario, config: VectorizeConfig, window: _Window, xy: F64, valid: B8) -> I64:
@@ -201,55 +219,62 @@ def _agent_polylines(scenario: Scenario, window: _Window, xy: F64, valid: B8) ->
     )
 
 
-def _in_reach(scenario: Scenario, origins: F64, radius: float) -> I64:
-    """Map polylines whose bounding box comes within ``radius`` of some origin (a superset of those in range).
+def _maps(scenes: Sequence[_Prepared], config: VectorizeConfig) -> tuple[_Polylines, I64]:
+    """The map polylines in reach of the targets of each scene, resampled, scene after scene, and their scenes.
 
-    Resampled points lie on the original segments, so no polyline outside this set can have one in range:
-    filtering first saves resampling the far side of a large map tile.
+    A polyline is in reach when its bounding box comes within ``map_radius_m`` of one of its scene's targets: a
+    superset of those with a point in range (resampled points lie on the original segments), found before
+    resampling, which then skips the far side of a large map tile. All scenes are resampled in one call, each
+    as on its own.
     """
-    m = scenario.map
-    nonempty = np.flatnonzero(np.diff(m.offsets) > 0)
-    starts = m.offsets[nonempty]
-    lo = np.minimum.reduceat(m.xy, starts, axis=0) if starts.size else np.zeros((0, 2))
-    hi = np.maximum.reduceat(m.xy, starts, axis=0) if starts.size else np.zeros((0, 2))
+    maps = [p.scenario.map for p in scenes]
+    num_scenes = len(scenes)
+    counts = np.concatenate([m.offsets[1:] - m.offsets[:-1] for m in maps])
+    offsets = offsets_from_counts(counts)
+    xy = np.concatenate([m.xy for m in maps])
+    line_scene = np.repeat(np.arange(num_scenes, dtype=np.int64), [m.num_polylines for m in maps])
+    nonempty = np.flatnonzero(counts > 0)
+    starts = offsets[nonempty]
     # reduceat runs each group to the next start, so a group followed by empty polylines still ends right.
-    gap = np.maximum(lo[None] - origins[:, None], 0.0) + np.maximum(origins[:, None] - hi[None], 0.0)
-    reach: B8 = (np.einsum("mpk,mpk->mp", gap, gap) <= radius * radius).any(axis=0)
-    return nonempty[reach].astype(np.int64)
+    lo = np.minimum.reduceat(xy, starts, axis=0) if starts.size else np.zeros((0, 2))
+    hi = np.maximum.reduceat(xy, starts, axis=0) if starts.size else np.zeros((0, 2))
+    # Every target with every nonempty polyline of its scene.
+    per_scene = np.bincount(line_scene[nonempty], minlength=num_scenes)
+    target_scene = np.repeat(np.arange(num_scenes, dtype=np.int64), [p.targets.size for p in scenes])
+    pair_target, within = ragged_arange(per_scene[target_scene])
+    pair_line = offsets_from_counts(per_scene)[target_scene][pair_target] + within
+    origin = np.concatenate([p.origins for p in scenes])[pair_target]
+    gap = np.maximum(lo[pair_line] - origin, 0.0) + np.maximum(origin - hi[pair_line], 0.0)
+    reach = np.zeros(nonempty.size, dtype=np.bool_)
+    reach[pair_line[np.einsum("ij,ij->i", gap, gap) <= config.map_radius_m * config.map_radius_m]] = True
+    chosen = nonempty[reach]
+    scene = line_scene[chosen]
 
-
-def _map_polylines(scenario: Scenario, config: VectorizeConfig, chosen: I64) -> _Polylines:
-    """The chosen map polylines resampled at ``config.map_resample_m``, polygons closed."""
-    m = scenario.map
-    rows, counts = _gather(m.offsets, chosen)
-    kind = m.kind[chosen]
-    xy, offsets = resample_polylines(
-        m.xy[rows], offsets_from_counts(counts), config.map_resample_m, closed=np.isin(kind, _POLYGON_KINDS)
+    rows, chosen_counts = _gather(offsets, chosen)
+    kind = np.concatenate([m.kind for m in maps])[chosen]
+    resampled, resampled_offsets = resample_polylines(
+        xy[rows],
+        offsets_from_counts(chosen_counts),
+        config.map_resample_m,
+        closed=(kind[:, None] == _POLYGON_KINDS).any(axis=1),
+        groups=offsets_from_counts(np.bincount(scene, minlength=num_scenes)),
     )
-    speed = m.speed_limit[chosen]
-    attributes = np.stack(
-        [
-            m.turn_direction[chosen] == TurnDirection.LEFT,
-            m.turn_direction[chosen] == TurnDirection.RIGHT,
-            m.has_traffic_control[chosen],
-            m.is_intersection[chosen],
-            np.where(np.isfinite(speed), speed / SPEED_LIMIT_SCALE, 0.0),
-        ],
-        axis=1,
-    ).astype(np.float32)
-    return _Polylines(
-        xy=xy,
-        offsets=offsets,
-        time=np.zeros(xy.shape[0], dtype=np.float64),
+    turn = np.concatenate([m.turn_direction for m in maps])[chosen]
+    speed = np.concatenate([m.speed_limit for m in maps])[chosen]
+    attributes = np.empty((chosen.size, _NUM_ATTRIBUTES), dtype=np.float32)
+    attributes[:, 0] = turn == TurnDirection.LEFT
+    attributes[:, 1] = turn == TurnDirection.RIGHT
+    attributes[:, 2] = np.concatenate([m.has_traffic_control for m in maps])[chosen]
+    attributes[:, 3] = np.concatenate([m.is_intersection for m in maps])[chosen]
+    attributes[:, 4] = np.where(np.isfinite(speed), speed / SPEED_LIMIT_SCALE, 0.0)
+    lines = _Polylines(
+        xy=resampled,
+        offsets=resampled_offsets,
+        time=np.zeros(resampled.shape[0], dtype=np.float64),
         category=NUM_OBJECT_TYPES + kind.astype(np.int64),
-        attributes=attributes.reshape(chosen.size, _NUM_ATTRIBUTES),
+        attributes=attributes,
     )
-
-
-def _near(local: F64, polyline_of_point: I64, num_polylines: int, radius: float) -> B8:
-    """Polylines with any point within ``radius`` of the origin."""
-    close = np.einsum("ij,ij->i", local, local) <= radius * radius
-    return np.bincount(polyline_of_point[close], minlength=num_polylines) > 0
+    return lines, scene
 
 
 def _gather(offsets: I64, chosen: I64) -> tuple[I64, I64]:
@@ -257,18 +282,6 @@ def _gather(offsets: I64, chosen: I64) -> tuple[I64, I64]:
     counts = offsets[chosen + 1] - offsets[chosen]
     group, within = ragged_arange(counts)
     return offsets[chosen][group] + within, counts
-
-
-def _take(lines: _Polylines, points: F64, chosen: I64) -> _Polylines:
-    """The chosen polylines of ``lines``, in the chosen order, with ``points`` (``lines.xy`` transformed)."""
-    rows, counts = _gather(lines.offsets, chosen)
-    return _Polylines(
-        xy=points[rows],
-        offsets=offsets_from_counts(counts),
-        time=lines.time[rows],
-        category=lines.category[chosen],
-        attributes=lines.attributes[chosen],
-    )
 
 
 def chain_and_split(counts: I64, reverse: B8, max_vectors: int) -> tuple[I64, I64, I64, I64]:
@@ -304,25 +317,194 @@ def chain_and_split(counts: I64, reverse: B8, max_vectors: int) -> tuple[I64, I6
     return start, end, piece, source
 
 
-def _vectors(lines: _Polylines, num_agents: int, max_vectors: int) -> tuple[F32, I64, I64, F32]:
-    """Feature rows, polyline of every vector, category and id coordinates of every polyline.
 
-    ``lines`` holds target-frame points; its first ``num_agents`` polylines are trajectories.
+def _vectors(lines: _Polylines, reverse: B8, max_vectors: int) -> tuple[F32, I64, I64, F32, I64]:
+    """Feature rows, piece of every vector, then category, id coordinates and source polyline of every piece.
+
+    ``lines`` holds target-frame points; ``reverse`` marks its trajectories (split from their end).
     """
-    counts = np.diff(lines.offsets)
-    reverse = np.arange(counts.size) < num_agents
-    start, end, piece, source = chain_and_split(counts, reverse, max_vectors)
-    num_vec = start.size
-    vectors = np.zeros((num_vec, NUM_FEATURES), dtype=np.float32)
-    vectors[:, X_START : Y_START + 1] = lines.xy[start]
+    start, end, piece, source = chain_and_split(np.diff(lines.offsets), reverse, max_vectors)
+    # What a vector takes from its polyline (category one-hot and attributes) is one row per polyline,
+    # gathered once per vector.
+    num_lines = lines.category.size
+    per_line = np.zeros((num_lines, NUM_FEATURES), dtype=np.float32)
+    per_line[np.arange(num_lines), CATEGORY_ONE_HOT + lines.category] = 1.0
+    per_line[:, [TURN_LEFT, TURN_RIGHT, TRAFFIC_CONTROL, INTERSECTION, SPEED_LIMIT]] = lines.attributes
+    vectors = per_line[source[piece]]
+    start_xy = lines.xy[start].astype(np.float32)
+    vectors[:, X_START : Y_START + 1] = start_xy
     vectors[:, X_END : Y_END + 1] = lines.xy[end]
-    vec_source = source[piece]
-    vectors[np.arange(num_vec), CATEGORY_ONE_HOT + lines.category[vec_source]] = 1.0
     vectors[:, TIMESTAMP] = lines.time[end]
-    vectors[:, [TURN_LEFT, TURN_RIGHT, TRAFFIC_CONTROL, INTERSECTION, SPEED_LIMIT]] = lines.attributes[vec_source]
     piece_offsets = offsets_from_counts(np.bincount(piece, minlength=source.size))
-    id_xy = np.minimum.reduceat(vectors[:, X_START : Y_START + 1], piece_offsets[:-1], axis=0)
-    return vectors, piece, lines.category[source], id_xy.astype(np.float32)
+    id_xy = np.minimum.reduceat(start_xy, piece_offsets[:-1], axis=0)
+    return vectors, piece, lines.category[source], id_xy, source
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """What vectorization does scene by scene: the targets, their frames and windows, and the trajectories."""
+
+    scenario: Scenario
+    targets: I64  # [T] track indices
+    headings: F64  # [T]
+    origins: F64  # [T, 2]
+    agents: _Polylines  # map frame, one trajectory per track, track order
+    history: F32  # [T, H, 2] the targets' windows in their own frames, unobserved steps 0
+    future: F32  # [T, F, 2]
+    target_valid: B8  # [T, H + F]
+
+    @property
+    def size(self) -> int:
+        """About how many (target, point) pairs the scene adds to a batch's frame transform."""
+        return int(self.targets.size * (self.agents.xy.shape[0] + self.scenario.map.xy.shape[0]))
+
+
+def _prepare(scenario: Scenario, config: VectorizeConfig) -> _Prepared:
+    """Validate a scene, pick its targets and their frames, and build its trajectories."""
+    scenario.validate()
+    window = _window_of(scenario, config)
+    xy, valid, source_heading = _dense_tracks(scenario, window)
+    targets = _select_targets(scenario, config, window, xy, valid)
+    if config.include_map and scenario.map.num_polylines == 0:
+        raise ScenarioError(EMPTY_MAP, "the scene has no map polylines", scenario_id=scenario.scenario_id)
+    h = window.history
+    headings = estimate_heading(
+        xy[targets, :h],
+        valid[targets, :h],
+        source_heading[targets, h - 1],
+        min_displacement_m=config.heading_min_displacement_m,
+        use_source_heading=config.use_source_heading,
+    )
+    origins = xy[targets, h - 1]
+    track_local = to_local_frame(xy[targets], origins[:, None], headings[:, None])
+    target_valid = valid[targets]
+    track_local[~target_valid] = 0.0
+    return _Prepared(
+        scenario=scenario,
+        targets=targets,
+        headings=headings,
+        origins=origins,
+        agents=_agent_polylines(scenario, window, xy, valid),
+        history=track_local[:, :h].astype(np.float32),
+        future=track_local[:, h:].astype(np.float32),
+        target_valid=target_valid,
+    )
+
+
+def _scene_lines(scenes: Sequence[_Prepared], config: VectorizeConfig) -> tuple[_Polylines, F64, I64]:
+    """The polylines of all scenes, scene after scene, each scene's trajectories first.
+
+    Returns them, the squared context radius of every point and the polyline offsets of the scenes ``[S + 1]``.
+    """
+    agents = _Polylines.concatenate([p.agents for p in scenes])
+    per_scene = np.array([p.agents.num_polylines for p in scenes], dtype=np.int64)
+    agent_radius_sq = config.agent_radius_m * config.agent_radius_m
+    if not config.include_map:
+        return agents, np.full(agents.xy.shape[0], agent_radius_sq), offsets_from_counts(per_scene)
+    maps, map_scene = _maps(scenes, config)
+    agent_scene = np.repeat(np.arange(len(scenes), dtype=np.int64), per_scene)
+    order = np.argsort(np.concatenate([agent_scene, map_scene]), kind="stable")
+    lines = _Polylines.concatenate([agents, maps]).take(order)
+    is_map = order >= agents.num_polylines
+    map_radius_sq = config.map_radius_m * config.map_radius_m
+    radius_sq = np.where(is_map[lines.polyline_of_point], map_radius_sq, agent_radius_sq)
+    return lines, radius_sq, offsets_from_counts(per_scene + np.bincount(map_scene, minlength=len(scenes)))
+
+
+def _assemble(scenes: Sequence[_Prepared], config: VectorizeConfig) -> list[list[Sample]]:
+    """The samples of prepared scenes, all targets of all scenes at once.
+
+    Every point is taken into the frame of every target of its scene, the polylines near each target are
+    chosen (its own trajectory first, then other agents, then the map) and all samples are vectorized in
+    one pass; each value is computed as it would be for one target alone.
+    """
+    lines, radius_sq, scene_lines = _scene_lines(scenes, config)
+    scene_points = lines.offsets[scene_lines]
+    num_targets = np.array([p.targets.size for p in scenes], dtype=np.int64)
+    num_tracks = np.array([p.scenario.tracks.num_tracks for p in scenes], dtype=np.int64)
+    scene = np.repeat(np.arange(len(scenes), dtype=np.int64), num_targets)  # of every target
+    point_start = scene_points[:-1][scene]
+    line_start = scene_lines[:-1][scene]
+    num_points = (scene_points[1:] - scene_points[:-1])[scene]
+    tracks_of = num_tracks[scene]
+    targets = np.concatenate([p.targets for p in scenes])
+
+    # Every target with every point of its scene, in the target's frame.
+    pair_start = offsets_from_counts(num_points)
+    pair_target, within = ragged_arange(num_points)
+    pair_point = point_start[pair_target] + within
+    local = to_local_frame(
+        lines.xy[pair_point],
+        np.concatenate([p.origins for p in scenes])[pair_target],
+        np.concatenate([p.headings for p in scenes])[pair_target],
+    )
+    close = np.einsum("ij,ij->i", local, local) <= radius_sq[pair_point]
+
+    # near[near_start[m] + k]: polyline k of target m's scene has a point within its radius of the target.
+    near_start = offsets_from_counts((scene_lines[1:] - scene_lines[:-1])[scene])
+    hit_target = pair_target[close]
+    hit_line = lines.polyline_of_point[pair_point[close]] - line_start[hit_target]
+    if not config.include_agents:
+        keep = hit_line >= tracks_of[hit_target]
+        hit_target, hit_line = hit_target[keep], hit_line[keep]
+    near = np.zeros(int(near_start[-1]), dtype=np.bool_)
+    near[near_start[hit_target] + hit_line] = True
+    near[near_start[:-1] + targets] = False
+    entry = np.flatnonzero(near)
+    entry_target = np.searchsorted(near_start, entry, side="right") - 1
+    # A stable sort by sample keeps each target's trajectory (listed first) ahead of its sample's other polylines.
+    sample = np.concatenate([np.arange(targets.size, dtype=np.int64), entry_target])
+    local_line = np.concatenate([targets, entry - near_start[entry_target]])
+    order = np.argsort(sample, kind="stable")
+    sample, local_line = sample[order], local_line[order]
+
+    line = line_start[sample] + local_line
+    first = lines.offsets[line]
+    counts = lines.offsets[line + 1] - first
+    group, within = ragged_arange(counts)
+    point = first[group] + within
+    chosen = _Polylines(
+        xy=local[pair_start[sample][group] + point - point_start[sample][group]],
+        offsets=offsets_from_counts(counts),
+        time=lines.time[point],
+        category=lines.category[line],
+        attributes=lines.attributes[line],
+    )
+    vectors, piece, polyline_category, id_xy, source = _vectors(
+        chosen, local_line < tracks_of[sample], config.max_vectors_per_polyline
+    )
+    piece_offsets = offsets_from_counts(np.bincount(sample[source], minlength=targets.size))
+    vector_offsets = np.searchsorted(piece, piece_offsets)
+    vector_polyline = piece - np.repeat(piece_offsets[:-1], vector_offsets[1:] - vector_offsets[:-1])
+
+    p_off, v_off = piece_offsets.tolist(), vector_offsets.tolist()
+    out: list[list[Sample]] = []
+    m = 0
+    for prepared in scenes:
+        samples = []
+        ids = prepared.scenario.tracks.ids
+        h = prepared.history.shape[1]
+        for t, (target, heading) in enumerate(zip(prepared.targets.tolist(), prepared.headings.tolist(), strict=True)):
+            samples.append(
+                Sample(
+                    scenario_id=prepared.scenario.scenario_id,
+                    track_id=ids[target],
+                    vectors=vectors[v_off[m] : v_off[m + 1]],
+                    vector_polyline=vector_polyline[v_off[m] : v_off[m + 1]],
+                    polyline_category=polyline_category[p_off[m] : p_off[m + 1]],
+                    polyline_id_xy=id_xy[p_off[m] : p_off[m + 1]],
+                    target_polyline=0,
+                    history=prepared.history[t],
+                    history_valid=prepared.target_valid[t, :h],
+                    future=prepared.future[t],
+                    future_valid=prepared.target_valid[t, h:],
+                    origin=prepared.origins[t],
+                    heading=heading,
+                )
+            )
+            m += 1
+        out.append(samples)
+    return out
 
 
 def vectorize_scenario(scenario: Scenario, config: VectorizeConfig) -> list[Sample]:
@@ -341,65 +523,39 @@ def vectorize_scenario(scenario: Scenario, config: VectorizeConfig) -> list[Samp
             step or at fewer than ``min_history_steps`` history steps, ``empty_map`` when the map is
             required and the scene has no map polyline at all.
     """
-    scenario.validate()
-    window = _window_of(scenario, config)
-    xy, valid, source_heading = _dense_tracks(scenario, window)
-    targets = _select_targets(scenario, config, window, xy, valid)
-    if config.include_map and scenario.map.num_polylines == 0:
-        raise ScenarioError(EMPTY_MAP, "the scene has no map polylines", scenario_id=scenario.scenario_id)
+    return _assemble([_prepare(scenario, config)], config)[0]
 
-    h = window.history
-    headings = estimate_heading(
-        xy[targets, :h],
-        valid[targets, :h],
-        source_heading[targets, h - 1],
-        min_displacement_m=config.heading_min_displacement_m,
-        use_source_heading=config.use_source_heading,
-    )
-    agents = _agent_polylines(scenario, window, xy, valid)
-    agent_of_point = agents.polyline_of_point
-    map_lines = (
-        _map_polylines(scenario, config, _in_reach(scenario, xy[targets, h - 1], config.map_radius_m))
-        if config.include_map
-        else None
-    )
-    map_of_point = map_lines.polyline_of_point if map_lines is not None else np.zeros(0, np.int64)
 
-    samples = []
-    for target, heading in zip(targets.tolist(), headings.tolist(), strict=True):
-        origin = xy[target, h - 1].copy()
-        agent_local = to_local_frame(agents.xy, origin, heading)
-        others = np.zeros(0, dtype=np.int64)
-        if config.include_agents:
-            near = _near(agent_local, agent_of_point, scenario.tracks.num_tracks, config.agent_radius_m)
-            near[target] = False
-            others = np.flatnonzero(near)
-        chosen_agents = np.concatenate([[target], others]).astype(np.int64)
-        parts = [_take(agents, agent_local, chosen_agents)]
-        if map_lines is not None:
-            map_local = to_local_frame(map_lines.xy, origin, heading)
-            near_map = _near(map_local, map_of_point, map_lines.num_polylines, config.map_radius_m)
-            parts.append(_take(map_lines, map_local, np.flatnonzero(near_map)))
-        vectors, vector_polyline, polyline_category, id_xy = _vectors(
-            _Polylines.concatenate(parts), chosen_agents.size, config.max_vectors_per_polyline
-        )
-        track_local = to_local_frame(xy[target], origin, heading)
-        track_local[~valid[target]] = 0.0
-        samples.append(
-            Sample(
-                scenario_id=scenario.scenario_id,
-                track_id=scenario.tracks.ids[target],
-                vectors=vectors,
-                vector_polyline=vector_polyline,
-                polyline_category=polyline_category,
-                polyline_id_xy=id_xy,
-                target_polyline=0,
-                history=track_local[:h].astype(np.float32),
-                history_valid=valid[target, :h].copy(),
-                future=track_local[h:].astype(np.float32),
-                future_valid=valid[target, h:].copy(),
-                origin=origin,
-                heading=float(heading),
-            )
-        )
-    return samples
+def vectorize_scenarios(scenarios: Sequence[Scenario], config: VectorizeConfig) -> list[list[Sample] | ScenarioError]:
+    """:func:`vectorize_scenario` of many scenes: the same samples, with the targets of many scenes vectorized together.
+
+    Scenes are prepared one by one (targets, frames, resampled map), then assembled in batches of about
+    ``_PAIRS_PER_BATCH`` (target, point) pairs, a few numpy calls per batch instead of per scene.
+
+    Returns:
+        Per scene, its samples or the ScenarioError that :func:`vectorize_scenario` raises for it.
+    """
+    results: list[list[Sample] | ScenarioError] = []
+    batch: list[tuple[int, _Prepared]] = []
+    pairs = 0
+
+    def flush() -> None:
+        for (i, _), samples in zip(batch, _assemble([p for _, p in batch], config), strict=True):
+            results[i] = samples
+        batch.clear()
+
+    for scenario in scenarios:
+        try:
+            prepared = _prepare(scenario, config)
+        except ScenarioError as exc:
+            results.append(exc)
+            continue
+        results.append([])
+        if batch and pairs + prepared.size > _PAIRS_PER_BATCH:
+            flush()
+            pairs = 0
+        batch.append((len(results) - 1, prepared))
+        pairs += prepared.size
+    if batch:
+        flush()
+    return results

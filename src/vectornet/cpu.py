@@ -1,0 +1,153 @@
+"""CPU execution settings of the model: intra-op threads per batch, and freed memory kept for reuse.
+
+**Threads.** A batch-1 forward is about 130 small ops. With two intra-op threads every op ends at a barrier,
+and when another job holds one of the two cores each barrier waits for a scheduler slice: one scene took
+22-25 ms instead of 1 ms (issue 14). One thread loses little at that size on an idle machine and does not
+stall, so :func:`threads_for` gives a batch below :data:`SMALL_BATCH_VECTORS` one thread. A larger batch gets
+the allowed threads less the cores other processes keep busy (:class:`BusyCores`): two threads beside one busy
+process were slower at batch 64 than one. ``benchmarks/model_speed.py`` measures the policy idle and beside a
+busy process.
+
+**Memory.** A batch-64 forward allocates and frees activations of about 13 MB each. glibc returns freed memory
+at the top of its heap to the OS once more than its trim threshold is free (at most 64 MiB, adjusted on the
+fly), so every batch faults its activations back in, one 4 KiB page at a time: 14,000 page faults and about a
+third of an inference step here. :func:`retain_freed_memory` raises that threshold, so the process keeps up to
+:data:`RETAINED_BYTES` of freed memory for the next batch; the peak memory does not change.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import os
+import sys
+import time
+from collections.abc import Iterator
+from typing import Final
+
+import torch
+
+# Vectors in a batch below which a forward runs on one thread (the paper's average scene has 795: about 10
+# such scenes). Measured on 2 cores: one thread is 0-20 % slower than two at batch 1 idle, and 10x faster
+# beside one busy process.
+SMALL_BATCH_VECTORS: Final = 8192
+# Freed memory the process keeps for reuse: ten activations of a batch of 64 average scenes.
+RETAINED_BYTES: Final = 256 << 20
+# glibc's largest mmap threshold on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX): allocations above it are mapped and
+# unmapped each time whatever the setting.
+_MMAP_THRESHOLD_BYTES: Final = 32 << 20
+# mallopt parameters, from glibc's malloc.h.
+_M_TRIM_THRESHOLD: Final = -1
+_M_MMAP_THRESHOLD: Final = -3
+# /proc/stat's unit (USER_HZ).
+_CLOCK_TICKS: Final = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+_retained = False
+
+
+def retain_freed_memory() -> bool:
+    """Keep up to :data:`RETAINED_BYTES` of freed memory for reuse instead of returning it to the OS (glibc).
+
+    Process-wide and idempotent; a no-op returning False outside Linux/glibc or if glibc refuses a setting.
+    Setting either threshold stops glibc adjusting them on the fly, so both are set: the mmap threshold to its
+    maximum (where glibc's own adjustment would take it for these allocations).
+
+    Returns:
+        Whether the setting is in effect.
+    """
+    global _retained
+    if _retained:
+        return True
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (e.g. musl has no mallopt)
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    _retained = bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_BYTES)) and bool(
+        mallopt(_M_TRIM_THRESHOLD, RETAINED_BYTES)
+    )
+    return _retained
+
+
+def threads_for(num_vectors: int, max_threads: int, busy_cores: float = 0.0) -> int:
+    """Intra-op threads for a forward over ``num_vectors`` vectors.
+
+    One for a small batch; else ``max_threads``, less the cores that other processes keep busy
+    (``busy_cores``, e.g. :meth:`BusyCores.update`), and at least one.
+    """
+    if max_threads < 1:
+        raise ValueError(f"max_threads must be >= 1, got {max_threads}")
+    if num_vectors < SMALL_BATCH_VECTORS:
+        return 1
+    free = round(_available_cores() - busy_cores)
+    return max(1, min(max_threads, free))
+
+
+def _available_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+class BusyCores:
+    """How many cores other processes kept busy lately: the machine's busy CPU time less this process's.
+
+    Read from ``/proc/stat`` (Linux) at most every ``window_s`` seconds, so that its 10 ms ticks average out;
+    between reads, and where ``/proc/stat`` cannot be read (0 then), :meth:`update` returns the last estimate.
+    """
+
+    def __init__(self, window_s: float = 0.25, stat_path: str = "/proc/stat") -> None:
+        if not window_s > 0.0:
+            raise ValueError(f"window_s must be > 0, got {window_s}")
+        self.window_s = window_s
+        self.stat_path = stat_path
+        self.estimate = 0.0
+        self._last = self._sample()
+
+    @staticmethod
+    def _clock() -> float:
+        return time.monotonic()
+
+    @staticmethod
+    def _process_seconds() -> float:
+        own = os.times()
+        return own.user + own.system
+
+    def update(self) -> float:
+        """The estimate, refreshed when the last read is at least ``window_s`` old."""
+        if self._last is None or self._clock() - self._last[0] < self.window_s:
+            return self.estimate
+        sample = self._sample()
+        if sample is not None:
+            wall, busy, own = (now - before for now, before in zip(sample, self._last, strict=True))
+            self.estimate = max(0.0, (busy - own) / wall)
+            self._last = sample
+        return self.estimate
+
+    def _sample(self) -> tuple[float, float, float] | None:
+        """``(monotonic s, machine busy CPU s, this process's CPU s)``, or None where unreadable."""
+        try:
+            with open(self.stat_path, "rb") as f:
+                ticks = [int(t) for t in f.readline().split()[1:9]]
+        except (OSError, ValueError):
+            return None
+        if len(ticks) < 8:
+            return None
+        # user nice system idle iowait irq softirq steal: all but idle and iowait keep a core busy.
+        busy = sum(ticks) - ticks[3] - ticks[4]
+        return self._clock(), busy / _CLOCK_TICKS, self._process_seconds()
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """Set the intra-op thread count of torch to ``threads`` inside the block, and restore it after."""
+    before = torch.get_num_threads()
+    if threads != before:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        if threads != before:
+            torch.set_num_threads(before)

@@ -1,0 +1,168 @@
+"""CPU settings: threads per batch (and the inference loop that applies them), and freed memory kept for reuse."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from vectornet import cpu
+from vectornet.cpu import SMALL_BATCH_VECTORS, BusyCores, retain_freed_memory, threads_for, torch_threads
+from vectornet.data.paper_scene import paper_average_sample
+from vectornet.data.sample import Batch, collate
+from vectornet.model import Prediction
+from vectornet.train.evaluate import run_model
+
+
+def test_threads_for_small_and_large_batches_and_busy_cores(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(cpu, "_available_cores", lambda: 2)
+    assert threads_for(795, 2) == 1
+    assert threads_for(SMALL_BATCH_VECTORS - 1, 2) == 1
+    assert threads_for(SMALL_BATCH_VECTORS, 2) == 2
+    assert threads_for(10**6, 1) == 1
+    # Other processes keep cores busy: a large batch leaves them to them, down to one thread.
+    assert threads_for(10**6, 2, busy_cores=0.3) == 2
+    assert threads_for(10**6, 2, busy_cores=1.0) == 1
+    assert threads_for(10**6, 2, busy_cores=7.0) == 1
+    assert threads_for(795, 2, busy_cores=0.0) == 1
+    monkeypatch.setattr(cpu, "_available_cores", lambda: 8)
+    assert threads_for(10**6, 4, busy_cores=3.0) == 4
+    assert threads_for(10**6, 8, busy_cores=3.0) == 5
+    with pytest.raises(ValueError, match="max_threads must be >= 1, got 0"):
+        threads_for(795, 0)
+
+
+class _FakeMachine:
+    """A /proc/stat file, a clock and this process's CPU time, all set by hand."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.now, self.own = path, 0.0, 0.0
+        self.write(busy_ticks=0)
+
+    def write(self, busy_ticks: int) -> None:
+        # user nice system idle iowait irq softirq steal guest guest_nice; busy split over user and system.
+        self.path.write_text(f"cpu  {busy_ticks // 2} 0 {busy_ticks - busy_ticks // 2} 99999 7 0 0 0 0 0\ncpu0 1 2 3\n")
+
+
+def test_busy_cores_counts_other_processes_only(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    machine = _FakeMachine(tmp_path / "stat")
+    monkeypatch.setattr(BusyCores, "_clock", staticmethod(lambda: machine.now))
+    monkeypatch.setattr(BusyCores, "_process_seconds", staticmethod(lambda: machine.own))
+    busy = BusyCores(window_s=0.25, stat_path=str(machine.path))
+    assert busy.update() == 0.0
+    # One second: the machine was busy 1.5 core-seconds, 0.5 of them ours: one other core was busy.
+    ticks = cpu._CLOCK_TICKS
+    machine.now, machine.own = 1.0, 0.5
+    machine.write(busy_ticks=int(1.5 * ticks))
+    assert busy.update() == pytest.approx(1.0)
+    # Within the window the estimate is kept (the file is not read).
+    machine.now = 1.1
+    machine.write(busy_ticks=int(9.0 * ticks))
+    assert busy.update() == pytest.approx(1.0)
+    # The next window: only this process was busy.
+    machine.now, machine.own = 2.0, 1.5
+    machine.write(busy_ticks=int(2.5 * ticks))
+    assert busy.update() == pytest.approx(0.0)
+
+
+def test_busy_cores_without_proc_stat_is_zero(tmp_path: Path) -> None:
+    busy = BusyCores(stat_path=str(tmp_path / "missing"))
+    assert busy.update() == 0.0
+    (tmp_path / "garbled").write_text("cpu  a b c\n")
+    assert BusyCores(stat_path=str(tmp_path / "garbled")).update() == 0.0
+    with pytest.raises(ValueError, match="window_s must be > 0, got 0"):
+        BusyCores(window_s=0.0)
+
+
+@pytest.fixture
+def two_threads() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.mark.usefixtures("two_threads")
+def test_torch_threads_sets_and_restores_even_on_error() -> None:
+    with torch_threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == 2
+    with pytest.raises(RuntimeError, match="boom"), torch_threads(1):
+        raise RuntimeError("boom")
+    assert torch.get_num_threads() == 2
+
+
+class _ThreadRecorder(nn.Module):
+    """Records torch's thread count at each call; predicts zeros."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[int] = []
+
+    def forward(self, batch: Batch) -> Prediction:
+        self.seen.append(torch.get_num_threads())
+        b = batch.num_scenes
+        return Prediction(torch.zeros(b, 1, 30, 2), torch.zeros(b, 1, 30), torch.zeros(b, 1),
+                          torch.zeros(batch.num_polylines), None, None)
+
+
+class _Busy(BusyCores):
+    def __init__(self, cores: float) -> None:
+        super().__init__(stat_path="/nonexistent")
+        self.estimate = cores
+
+
+@pytest.mark.usefixtures("two_threads")
+@pytest.mark.parametrize(("busy_cores", "large_threads"), [(0.0, 2), (1.0, 1)])
+def test_run_model_picks_threads_per_batch_and_load(
+    monkeypatch: pytest.MonkeyPatch, busy_cores: float, large_threads: int
+) -> None:
+    monkeypatch.setattr(cpu, "_available_cores", lambda: 2)
+    single = collate([paper_average_sample(0)])
+    large = collate([paper_average_sample(seed) for seed in range(SMALL_BATCH_VECTORS // 795 + 1)])
+    model = _ThreadRecorder()
+    batches = [single, large, single]
+    outputs = list(run_model(model, batches, device=torch.device("cpu"), busy=_Busy(busy_cores)))
+    assert len(outputs) == 3
+    assert model.seen == [1, large_threads, 1]
+    assert torch.get_num_threads() == 2
+
+
+# Four 12 MB buffers freed together leave 48 MB free at the top of the heap: above glibc's own trim threshold
+# (twice the 12 MB it adapts its mmap threshold to), below RETAINED_BYTES.
+_FAULTS = textwrap.dedent("""
+    import resource, sys, torch
+    from vectornet.cpu import retain_freed_memory
+
+    def faults():
+        for _ in range(3):
+            [torch.empty(3 << 20).fill_(1.0) for _ in range(4)]
+        start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(10):
+            [torch.empty(3 << 20).fill_(1.0) for _ in range(4)]
+        return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - start
+
+    before = faults()
+    assert retain_freed_memory() and retain_freed_memory()
+    print(before, faults())
+""")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
+def test_retained_memory_is_reused_without_page_faults() -> None:
+    out = subprocess.run([sys.executable, "-c", _FAULTS], capture_output=True, text=True, check=True)
+    before, after = (int(n) for n in out.stdout.split())
+    # 48 MB is ~12,000 pages a round when it is returned to the OS and faulted back in.
+    assert before > 10_000 and after < before / 20, (before, after)
+
+
+def test_retain_freed_memory_is_a_no_op_outside_linux(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(cpu, "_retained", False)
+    monkeypatch.setattr(sys, "platform", "darwin")
+    assert not retain_freed_memory()
