@@ -81,17 +81,23 @@ def step_seconds(threads: int, batch_size: int, repeats: int, inner: int, warmup
         for _ in range(warmup):
             step()
     times: dict[str, list[float]] = {p: [] for p in PRECISIONS}
+    cpu_times: dict[str, list[float]] = {p: [] for p in PRECISIONS}
     for _ in range(repeats):
         for precision, step in steps.items():
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
             for _ in range(inner):
                 step()
             times[precision].append((time.perf_counter() - start) / inner)
+            cpu_times[precision].append((time.process_time() - cpu_start) / inner)
     median = {p: statistics.median(t) for p, t in times.items()}
+    cpu = {p: statistics.median(t) for p, t in cpu_times.items()}
     return {
         "step_ms": {p: 1e3 * s for p, s in median.items()},
         "train_targets_per_s": {p: batch_size / s for p, s in median.items()},
         "bf16_speedup": median["fp32"] / median["bf16"],
+        # CPU seconds of the process per step: on one thread, what a step costs whatever else runs beside it.
+        "step_cpu_ms": {p: 1e3 * s for p, s in cpu.items()},
+        "bf16_cpu_speedup": cpu["fp32"] / cpu["bf16"],
         "repeats_ms": {p: [round(1e3 * s, 3) for s in t] for p, t in times.items()},
     }
 
@@ -175,13 +181,16 @@ def markdown(result: dict[str, Any]) -> str:
             f"Training step (forward + loss under autocast, backward, Adam) of the default model, paper average "
             f"scene, batch {setup['batch']}; medians of {setup['repeats']} x {setup['inner']} steps, the two "
             "precisions interleaved.", "",
-            "| threads | fp32 ms/step | bf16 ms/step | fp32 targets/s | bf16 targets/s | bf16 speed-up |",
-            "|---|---:|---:|---:|---:|---:|",
+            "| threads | fp32 ms/step | bf16 ms/step | fp32 targets/s | bf16 targets/s | bf16 speed-up | fp32 CPU "
+            "ms/step | bf16 CPU ms/step | bf16 CPU-time speed-up |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for threads, r in s["by_threads"].items():
             lines.append(f"| {threads} | {r['step_ms']['fp32']:.1f} | {r['step_ms']['bf16']:.1f} | "
                          f"{r['train_targets_per_s']['fp32']:.0f} | {r['train_targets_per_s']['bf16']:.0f} | "
-                         f"{r['bf16_speedup']:.2f}x |")
+                         f"{r['bf16_speedup']:.2f}x | {r['step_cpu_ms']['fp32']:.1f} | "
+                         f"{r['step_cpu_ms']['bf16']:.1f} | "
+                         f"{r['bf16_cpu_speedup']:.2f}x |")
         lines += [
             "",
             f"- CPU: {cpu['model_name']}, torch capability {cpu.get('torch_cpu_capability', '?')}; native bf16 / "
