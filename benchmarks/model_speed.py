@@ -285,8 +285,14 @@ def markdown(result: dict[str, Any]) -> str:
         ("inference (targets/s)", "inference_targets_per_s", "{:.0f}"),
         ("batch-1 latency (ms)", "batch1_latency_ms", "{:.3f}"),
     ]
-    lines = [
-        "# Model speed (paper average scene, batch 64)", "",
+    setup = result["setup"]
+    lines = ["# Model speed (paper average scene, batch 64)", ""]
+    load = setup["load_average_before"][0]
+    if load > setup["cpu_count"]:
+        lines += [f"**Measured on a busy machine** (load average {load:.1f} on {setup['cpu_count']} cores, the "
+                  "matmul peak below is that load's): every figure is slower than on an idle machine, and the "
+                  "reference was measured on an idle one. Compare figures of this run with each other.", ""]
+    lines += [
         "Best over the thread counts (and runtimes, for the latency) tried; per-thread figures in model_speed.json.",
         "", "| figure | ours | reference | goal (5x) | vs reference | goal met |", "|---|---|---|---|---|---|",
     ]
@@ -297,7 +303,6 @@ def markdown(result: dict[str, Any]) -> str:
         met = ours <= goal if lower else ours >= goal
         lines.append(f"| {label} | {fmt.format(ours)} | {ref:g} | {goal:g} | {speedup:.1f}x | "
                      f"{'yes' if met else 'no'} |")
-    setup = result["setup"]
     lines += ["", f"Fastest batch-1 runtime: {result['batch1_latency_runtime']}.", "",
               "| threads | train targets/s | inference targets/s | batch-1 ms | inference % of matmul peak "
               "| bf16 inference targets/s | bf16 batch-1 ms |", "|---|---|---|---|---|---|---|"]

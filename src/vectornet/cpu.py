@@ -29,10 +29,10 @@ from typing import Final
 import torch
 
 # Vectors in a batch below which a forward runs on one thread (the paper's average scene has 795: about 10
-# such scenes). Measured on 2 cores: one thread is 0-20 % slower than two at batch 1 idle, and 10x faster
-# beside one busy process.
+# such scenes). On 2 cores at batch 1, one thread was 17 % slower than two on an idle machine (1.18 against
+# 1.01 ms before issue 14) and 2.7x faster beside one busy process (benchmarks/results/model_speed.json).
 SMALL_BATCH_VECTORS: Final = 8192
-# Freed memory the process keeps for reuse: ten activations of a batch of 64 average scenes.
+# Freed memory the process keeps for reuse: about twenty [V, 64] activations of a batch of 64 average scenes.
 RETAINED_BYTES: Final = 256 << 20
 # glibc's largest mmap threshold on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX): allocations above it are mapped and
 # unmapped each time whatever the setting.

@@ -246,7 +246,8 @@ def _codes(column: pa.ChunkedArray | pa.Array) -> tuple[npt.NDArray[np.int64], l
     """Dictionary codes (first-appearance order) and the dictionary values of a string column."""
     arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
     enc = arr if pa.types.is_dictionary(arr.type) else pc.dictionary_encode(arr)
-    codes = enc.indices.fill_null(-1).to_numpy(zero_copy_only=False).astype(np.int64)
+    indices = enc.indices.fill_null(-1) if enc.indices.null_count else enc.indices
+    codes = indices.to_numpy(zero_copy_only=False).astype(np.int64)
     return codes, enc.dictionary.to_pylist()
 
 
@@ -255,7 +256,7 @@ def _float(table: pa.Table, name: str, dtype: type[np.floating], rows: int) -> n
     if name not in table.column_names:
         return np.full(rows, np.nan, dtype=dtype)
     col = table.column(name).cast(pa.float64())
-    return np.asarray(col.fill_null(np.nan).to_numpy(), dtype=dtype)
+    return np.asarray((col.fill_null(np.nan) if col.null_count else col).to_numpy(), dtype=dtype)
 
 
 def _is_sorted(*keys: npt.NDArray[np.int64]) -> bool:
@@ -498,7 +499,8 @@ class TableSource:
         def flag(name: str) -> npt.NDArray[np.bool_]:
             if name not in table.column_names:
                 return np.zeros(len(g), dtype=np.bool_)
-            col = table.column(name).fill_null(False)
+            col = table.column(name)
+            col = col.fill_null(False) if col.null_count else col
             return np.asarray(col.to_numpy(zero_copy_only=False), dtype=np.bool_)[o][g]
 
         if "turn_direction" in table.column_names:

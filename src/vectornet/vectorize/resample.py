@@ -127,13 +127,14 @@ def resample_polylines(
     nxt = np.minimum(idx + 1, hi)
     seg_len = np.where(nxt > idx, seg[idx], 0.0)
     frac = np.divide(query - cum[idx], seg_len, out=np.zeros_like(query), where=seg_len > 0)
-    at = xy[idx]
-    samples = at + frac[:, None] * (xy[nxt] - at)
+    at = np.take(xy, idx, axis=0)
+    samples = at + frac[:, None] * (np.take(xy, nxt, axis=0) - at)
 
-    out = np.empty((int(out_offsets[-1]), 2), dtype=np.float64)
-    out[out_offsets[poly] + j] = samples
-    out[out_offsets[1:][has_length] - 1] = xy[last[has_length]]
-    return out, out_offsets
+    # Rows are scattered as complex numbers (the same bytes), one item per point: several times faster.
+    out = np.empty(int(out_offsets[-1]), dtype=np.complex128)
+    out[out_offsets[poly] + j] = samples.view(np.complex128).reshape(-1)
+    out[out_offsets[1:][has_length] - 1] = np.ascontiguousarray(xy).view(np.complex128).reshape(-1)[last[has_length]]
+    return out.view(np.float64).reshape(-1, 2), out_offsets
 
 
 def _group_cumsum(seg_param: F64, bounds: I64) -> tuple[F64, F64]:
@@ -144,7 +145,9 @@ def _group_cumsum(seg_param: F64, bounds: I64) -> tuple[F64, F64]:
     """
     counts = bounds[1:] - bounds[:-1]
     group, within = ragged_arange(counts)
-    padded = np.zeros((counts.size, int(counts.max()) if counts.size else 0), dtype=np.float64)
+    width = int(counts.max()) if counts.size else 0
+    cell = group * width + within
+    padded = np.zeros((counts.size, width), dtype=np.float64)
     inner = np.flatnonzero(within > 0)
-    padded[group[inner], within[inner]] = seg_param[inner - 1]
-    return group.astype(np.float64), np.cumsum(padded, axis=1)[group, within]
+    padded.reshape(-1)[cell[inner]] = seg_param[inner - 1]
+    return group.astype(np.float64), np.cumsum(padded, axis=1).reshape(-1)[cell]

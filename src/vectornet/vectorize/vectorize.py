@@ -48,6 +48,9 @@ _NUM_ATTRIBUTES = 5  # turn_left, turn_right, traffic_control, intersection, spe
 # (target, point) pairs transformed at once by vectorize_scenarios: bounds its memory (~100 MB) at a size where
 # the per-call overhead of numpy is long amortised.
 _PAIRS_PER_BATCH = 1 << 20
+# A polyline whose bounding box is farther than its radius plus this from a target cannot have a point near it,
+# whatever the rounding of the frame transform (errors of order 1e-9 m): its points are not transformed at all.
+_MARGIN_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -89,11 +92,11 @@ class _Polylines:
         """The chosen polylines, in the chosen order."""
         rows, counts = _gather(self.offsets, chosen)
         return _Polylines(
-            xy=self.xy[rows],
+            xy=np.take(self.xy, rows, axis=0),
             offsets=offsets_from_counts(counts),
             time=self.time[rows],
             category=self.category[chosen],
-            attributes=self.attributes[chosen],
+            attributes=np.take(self.attributes, chosen, axis=0),
         )
 
     @staticmethod
@@ -105,6 +108,14 @@ class _Polylines:
             category=np.concatenate([p.category for p in parts]),
             attributes=np.concatenate([p.attributes for p in parts]),
         )
+
+
+def _as_complex(xy: F64) -> npt.NDArray[np.complex128]:
+    """``[N, 2]`` points as ``[N]`` complex numbers, the same bytes.
+
+    Numpy gathers and scatters one item per point several times faster than a row of two.
+    """
+    return np.ascontiguousarray(xy, dtype=np.float64).view(np.complex128).reshape(-1)
 
 
 def _window_of(scenario: Scenario, config: VectorizeConfig) -> _Window:
@@ -126,17 +137,17 @@ def _dense_tracks(scenario: Scenario, window: _Window) -> tuple[F64, B8, F64]:
     num, length = tracks.num_tracks, window.length
     step = tracks.timestep.astype(np.int64) - window.first
     cell = tracks.track_index * length + step
-    points, heading_in = tracks.xy, tracks.heading
+    points, heading_in = _as_complex(tracks.xy), tracks.heading
     inside = (step >= 0) & (step < length)
     if not inside.all():
         cell, points, heading_in = cell[inside], points[inside], heading_in[inside]
-    xy = np.zeros((num * length, 2), dtype=np.float64)
+    xy = np.zeros(num * length, dtype=np.complex128)
     valid = np.zeros(num * length, dtype=np.bool_)
     heading = np.full(num * length, np.nan, dtype=np.float64)
     xy[cell] = points
     valid[cell] = True
     heading[cell] = heading_in
-    return xy.reshape(num, length, 2), valid.reshape(num, length), heading.reshape(num, length)
+    return xy.view(np.float64).reshape(num, length, 2), valid.reshape(num, length), heading.reshape(num, length)
 
 
 def _select_targets(scenario: Scenario, config: VectorizeConfig, window: _Window, xy: F64, valid: B8) -> I64:
@@ -229,31 +240,27 @@ def _maps(scenes: Sequence[_Prepared], config: VectorizeConfig) -> tuple[_Polyli
     """
     maps = [p.scenario.map for p in scenes]
     num_scenes = len(scenes)
-    counts = np.concatenate([m.offsets[1:] - m.offsets[:-1] for m in maps])
-    offsets = offsets_from_counts(counts)
+    per_scene = np.array([m.num_polylines for m in maps], dtype=np.int64)
+    offsets = offsets_from_counts(np.concatenate([m.offsets[1:] - m.offsets[:-1] for m in maps]))
     xy = np.concatenate([m.xy for m in maps])
-    line_scene = np.repeat(np.arange(num_scenes, dtype=np.int64), [m.num_polylines for m in maps])
-    nonempty = np.flatnonzero(counts > 0)
-    starts = offsets[nonempty]
-    # reduceat runs each group to the next start, so a group followed by empty polylines still ends right.
-    lo = np.minimum.reduceat(xy, starts, axis=0) if starts.size else np.zeros((0, 2))
-    hi = np.maximum.reduceat(xy, starts, axis=0) if starts.size else np.zeros((0, 2))
-    # Every target with every nonempty polyline of its scene.
-    per_scene = np.bincount(line_scene[nonempty], minlength=num_scenes)
     target_scene = np.repeat(np.arange(num_scenes, dtype=np.int64), [p.targets.size for p in scenes])
-    pair_target, within = ragged_arange(per_scene[target_scene])
-    pair_line = offsets_from_counts(per_scene)[target_scene][pair_target] + within
-    origin = np.concatenate([p.origins for p in scenes])[pair_target]
-    gap = np.maximum(lo[pair_line] - origin, 0.0) + np.maximum(origin - hi[pair_line], 0.0)
-    reach = np.zeros(nonempty.size, dtype=np.bool_)
-    reach[pair_line[np.einsum("ij,ij->i", gap, gap) <= config.map_radius_m * config.map_radius_m]] = True
-    chosen = nonempty[reach]
-    scene = line_scene[chosen]
+    _, line = _near_boxes(
+        xy,
+        offsets,
+        offsets_from_counts(per_scene)[target_scene],
+        per_scene[target_scene],
+        np.concatenate([p.origins for p in scenes]),
+        np.full(offsets.size - 1, config.map_radius_m * config.map_radius_m),
+    )
+    reach = np.zeros(offsets.size - 1, dtype=np.bool_)
+    reach[line] = True
+    chosen = np.flatnonzero(reach)
+    scene = np.repeat(np.arange(num_scenes, dtype=np.int64), per_scene)[chosen]
 
     rows, chosen_counts = _gather(offsets, chosen)
     kind = np.concatenate([m.kind for m in maps])[chosen]
     resampled, resampled_offsets = resample_polylines(
-        xy[rows],
+        np.take(xy, rows, axis=0),
         offsets_from_counts(chosen_counts),
         config.map_resample_m,
         closed=(kind[:, None] == _POLYGON_KINDS).any(axis=1),
@@ -330,10 +337,10 @@ def _vectors(lines: _Polylines, reverse: B8, max_vectors: int) -> tuple[F32, I64
     per_line = np.zeros((num_lines, NUM_FEATURES), dtype=np.float32)
     per_line[np.arange(num_lines), CATEGORY_ONE_HOT + lines.category] = 1.0
     per_line[:, [TURN_LEFT, TURN_RIGHT, TRAFFIC_CONTROL, INTERSECTION, SPEED_LIMIT]] = lines.attributes
-    vectors = per_line[source[piece]]
-    start_xy = lines.xy[start].astype(np.float32)
+    vectors = np.take(per_line, source[piece], axis=0)
+    start_xy = np.take(lines.xy, start, axis=0).astype(np.float32)
     vectors[:, X_START : Y_START + 1] = start_xy
-    vectors[:, X_END : Y_END + 1] = lines.xy[end]
+    vectors[:, X_END : Y_END + 1] = np.take(lines.xy, end, axis=0)
     vectors[:, TIMESTAMP] = lines.time[end]
     piece_offsets = offsets_from_counts(np.bincount(piece, minlength=source.size))
     id_xy = np.minimum.reduceat(start_xy, piece_offsets[:-1], axis=0)
@@ -394,56 +401,81 @@ def _prepare(scenario: Scenario, config: VectorizeConfig) -> _Prepared:
 def _scene_lines(scenes: Sequence[_Prepared], config: VectorizeConfig) -> tuple[_Polylines, F64, I64]:
     """The polylines of all scenes, scene after scene, each scene's trajectories first.
 
-    Returns them, the squared context radius of every point and the polyline offsets of the scenes ``[S + 1]``.
+    Returns them, the context radius of every polyline and the polyline offsets of the scenes ``[S + 1]``.
     """
     agents = _Polylines.concatenate([p.agents for p in scenes])
     per_scene = np.array([p.agents.num_polylines for p in scenes], dtype=np.int64)
-    agent_radius_sq = config.agent_radius_m * config.agent_radius_m
     if not config.include_map:
-        return agents, np.full(agents.xy.shape[0], agent_radius_sq), offsets_from_counts(per_scene)
+        return agents, np.full(agents.num_polylines, config.agent_radius_m), offsets_from_counts(per_scene)
     maps, map_scene = _maps(scenes, config)
     agent_scene = np.repeat(np.arange(len(scenes), dtype=np.int64), per_scene)
     order = np.argsort(np.concatenate([agent_scene, map_scene]), kind="stable")
     lines = _Polylines.concatenate([agents, maps]).take(order)
-    is_map = order >= agents.num_polylines
-    map_radius_sq = config.map_radius_m * config.map_radius_m
-    radius_sq = np.where(is_map[lines.polyline_of_point], map_radius_sq, agent_radius_sq)
-    return lines, radius_sq, offsets_from_counts(per_scene + np.bincount(map_scene, minlength=len(scenes)))
+    radius = np.where(order >= agents.num_polylines, config.map_radius_m, config.agent_radius_m)
+    return lines, radius, offsets_from_counts(per_scene + np.bincount(map_scene, minlength=len(scenes)))
+
+
+def _near_boxes(
+    xy: F64, offsets: I64, first_line: I64, num_lines: I64, origins: F64, reach_sq: F64
+) -> tuple[I64, I64]:
+    """(target, polyline) pairs whose polyline is nonempty and has its bounding box within reach of the target.
+
+    Target ``m`` is paired with polylines ``first_line[m]:first_line[m] + num_lines[m]`` (those of its scene);
+    ``reach_sq`` is each polyline's squared reach.
+    """
+    nonempty = offsets[1:] > offsets[:-1]
+    starts = offsets[:-1][nonempty]
+    lo = np.zeros((nonempty.size, 2))
+    hi = np.zeros((nonempty.size, 2))
+    if starts.size:
+        # reduceat runs each group to the next start, so a group followed by empty polylines still ends right.
+        lo[nonempty] = np.minimum.reduceat(xy, starts, axis=0)
+        hi[nonempty] = np.maximum.reduceat(xy, starts, axis=0)
+    target, within = ragged_arange(num_lines)
+    line = first_line[target] + within
+    origin = np.take(origins, target, axis=0)
+    gap = np.maximum(np.take(lo, line, axis=0) - origin, 0.0) + np.maximum(origin - np.take(hi, line, axis=0), 0.0)
+    keep = nonempty[line] & (np.einsum("ij,ij->i", gap, gap) <= reach_sq[line])
+    return target[keep], line[keep]
 
 
 def _assemble(scenes: Sequence[_Prepared], config: VectorizeConfig) -> list[list[Sample]]:
     """The samples of prepared scenes, all targets of all scenes at once.
 
-    Every point is taken into the frame of every target of its scene, the polylines near each target are
-    chosen (its own trajectory first, then other agents, then the map) and all samples are vectorized in
-    one pass; each value is computed as it would be for one target alone.
+    The points near each target are found in its frame, the polylines holding one are chosen (its own trajectory
+    first, then other agents, then the map) and all samples are vectorized in one pass; each value is computed as
+    it would be for one target alone.
     """
-    lines, radius_sq, scene_lines = _scene_lines(scenes, config)
-    scene_points = lines.offsets[scene_lines]
+    lines, radius, scene_lines = _scene_lines(scenes, config)
     num_targets = np.array([p.targets.size for p in scenes], dtype=np.int64)
     num_tracks = np.array([p.scenario.tracks.num_tracks for p in scenes], dtype=np.int64)
     scene = np.repeat(np.arange(len(scenes), dtype=np.int64), num_targets)  # of every target
-    point_start = scene_points[:-1][scene]
     line_start = scene_lines[:-1][scene]
-    num_points = (scene_points[1:] - scene_points[:-1])[scene]
+    num_lines = (scene_lines[1:] - scene_lines[:-1])[scene]
     tracks_of = num_tracks[scene]
     targets = np.concatenate([p.targets for p in scenes])
+    origins = np.concatenate([p.origins for p in scenes])
 
-    # Every target with every point of its scene, in the target's frame.
-    pair_start = offsets_from_counts(num_points)
-    pair_target, within = ragged_arange(num_points)
-    pair_point = point_start[pair_target] + within
+    # The points of every target's candidate polylines, in the target's frame. A candidate's bounding box comes
+    # within its radius (plus a margin far above rounding errors) of the target: no other can have a point near.
+    reach = radius + _MARGIN_M
+    cand_target, cand_line = _near_boxes(lines.xy, lines.offsets, line_start, num_lines, origins, reach * reach)
+    first = lines.offsets[cand_line]
+    counts = lines.offsets[cand_line + 1] - first
+    cand_rows = offsets_from_counts(counts)
+    group, within = ragged_arange(counts)
+    pair_target = cand_target[group]
     local = to_local_frame(
-        lines.xy[pair_point],
-        np.concatenate([p.origins for p in scenes])[pair_target],
+        np.take(lines.xy, first[group] + within, axis=0),
+        np.take(origins, pair_target, axis=0),
         np.concatenate([p.headings for p in scenes])[pair_target],
     )
-    close = np.einsum("ij,ij->i", local, local) <= radius_sq[pair_point]
+    close = np.flatnonzero(np.einsum("ij,ij->i", local, local) <= (radius * radius)[cand_line][group])
 
     # near[near_start[m] + k]: polyline k of target m's scene has a point within its radius of the target.
-    near_start = offsets_from_counts((scene_lines[1:] - scene_lines[:-1])[scene])
+    near_start = offsets_from_counts(num_lines)
     hit_target = pair_target[close]
-    hit_line = lines.polyline_of_point[pair_point[close]] - line_start[hit_target]
+    hit_line = cand_line[group[close]] - line_start[hit_target]
     if not config.include_agents:
         keep = hit_line >= tracks_of[hit_target]
         hit_target, hit_line = hit_target[keep], hit_line[keep]
@@ -458,17 +490,19 @@ def _assemble(scenes: Sequence[_Prepared], config: VectorizeConfig) -> list[list
     order = np.argsort(sample, kind="stable")
     sample, local_line = sample[order], local_line[order]
 
+    # Each chosen polyline is a candidate of its target: its points are a block of rows of local.
+    row_of = np.zeros(int(near_start[-1]), dtype=np.int64)
+    row_of[near_start[cand_target] + cand_line - line_start[cand_target]] = cand_rows[:-1]
     line = line_start[sample] + local_line
     first = lines.offsets[line]
     counts = lines.offsets[line + 1] - first
     group, within = ragged_arange(counts)
-    point = first[group] + within
     chosen = _Polylines(
-        xy=local[pair_start[sample][group] + point - point_start[sample][group]],
+        xy=np.take(local, row_of[near_start[sample] + local_line][group] + within, axis=0),
         offsets=offsets_from_counts(counts),
-        time=lines.time[point],
+        time=lines.time[first[group] + within],
         category=lines.category[line],
-        attributes=lines.attributes[line],
+        attributes=np.take(lines.attributes, line, axis=0),
     )
     vectors, piece, polyline_category, id_xy, source = _vectors(
         chosen, local_line < tracks_of[sample], config.max_vectors_per_polyline
