@@ -137,11 +137,11 @@ def world_probabilities(forecasts: list[Forecast]) -> F64:
 
     Exact ties are broken by less than :data:`_TIE_BREAK` so the devkit's unstable sort keeps worlds paired.
     """
-    probs: F64 = np.stack([f.probabilities for f in forecasts]).mean(axis=0)
-    probs = probs / probs.sum()
+    mean = np.stack([f.probabilities for f in forecasts]).mean(axis=0)
+    probs: F64 = np.asarray(mean / mean.sum(), dtype=np.float64)
     if (np.diff(probs) >= 0.0).any():
-        probs = probs + _TIE_BREAK * np.arange(probs.size, 0, -1) / probs.size
-        probs = probs / probs.sum()
+        tilted = probs + _TIE_BREAK * np.arange(probs.size, 0, -1) / probs.size
+        probs = np.asarray(tilted / tilted.sum(), dtype=np.float64)
     return probs
 
 
