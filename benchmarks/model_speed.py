@@ -7,7 +7,7 @@ and the machine's matmul GFLOP/s (a large torch.mm) to say how far inference is 
 thread policy users get (:func:`vectornet.cpu.threads_for`, applied by the Predictor and by ``vectornet
 evaluate/predict``): batch-1 and batch-64 inference idle and beside one busy single-threaded process
 (``python -c "while True: pass"``, pinned nowhere) that this script spawns, with the fixed thread counts beside
-the policy. Optionally ONNX Runtime's batch-1 latency (``--onnx``) and torch.compile (``--compile``). Every
+the policy. Optionally ONNX Runtime's batch-1 latency (``--onnx``) and the compiled runtime (``--compile``). Every
 figure is the median over repeats. The process keeps freed memory for reuse (:func:`vectornet.cpu.
 retain_freed_memory`), as the CLI, the Predictor and training do. Writes benchmarks/results/model_speed.json
 and .md.
@@ -37,6 +37,7 @@ from typing import Any, Final
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from vectornet.compiled import COMPILE_OPTIONS, CompiledModel
 from vectornet.cpu import SMALL_BATCH_VECTORS, BusyCores, retain_freed_memory, threads_for, torch_threads
 from vectornet.data.paper_scene import paper_average_sample
 from vectornet.data.sample import Batch, collate
@@ -201,13 +202,11 @@ def contention(args: argparse.Namespace, batch: Batch, single: Batch) -> dict[st
 
 
 def compiled(args: argparse.Namespace, batch: Batch, single: Batch) -> dict[str, float]:
-    """torch.compile (dynamic shapes, one compile for every batch): inference per thread count, and its cost."""
+    """The compiled runtime (``--runtime compiled``: torch.compile, dynamic shapes, C++ wrapper; one compile for
+    every batch): inference per thread count, and its compile time."""
     torch.manual_seed(0)
-    model = VectorNet(MODEL).eval()
-    # The layout's largest scene size is read with .item(): traced as a symbolic size instead of a graph break.
-    torch._dynamo.config.capture_scalar_outputs = True
     start = time.perf_counter()
-    fast: Any = torch.compile(model, dynamic=True)
+    fast = CompiledModel(VectorNet(MODEL))
     inference_step(fast, collate([paper_average_sample(seed) for seed in range(3)]))()
     out = {"compile_s": time.perf_counter() - start}
     for threads in args.threads:
@@ -270,7 +269,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "setup": {
             "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "model": MODEL.to_dict(),
             "batch": args.batch, "threads": args.threads, "repeats": args.repeats, "inner": args.inner,
-            "compile": args.compile, "onnx": args.onnx, "retain_freed_memory": retained,
+            "compile": args.compile, "compile_options": COMPILE_OPTIONS, "onnx": args.onnx,
+            "retain_freed_memory": retained,
             "torch": torch.__version__, "python": platform.python_version(), "machine": platform.processor() or
             platform.machine(), "cpu_count": os.cpu_count(), "load_average_before": load_before,
             "load_average_after": os.getloadavg(),
@@ -337,7 +337,8 @@ def markdown(result: dict[str, Any]) -> str:
             + ".")
     if result["compiled"]:
         c = result["compiled"]
-        lines.append(f"torch.compile(dynamic=True), compiled in {c['compile_s']:.0f} s: " + ", ".join(
+        lines.append(f"Compiled runtime (`--runtime compiled`: torch.compile, dynamic shapes, options "
+                     f"{setup.get('compile_options', {})}), compiled in {c['compile_s']:.0f} s: " + ", ".join(
             f"{t} thread(s) batch-1 {c[f'batch1_latency_ms_{t}_threads']:.3f} ms / inference "
             f"{c[f'inference_targets_per_s_{t}_threads']:.0f} targets/s" for t in setup["threads"]) + ".")
     lines += [
@@ -373,7 +374,8 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--matmul-size", type=int, default=2048)
     parser.add_argument("--compile", action="store_true",
-                        help="also time torch.compile(dynamic=True) inference at batch 64 and 1 (compiles once)")
+                        help="also time the compiled runtime (vectornet.compiled.CompiledModel) at batch 64 and 1 "
+                             "(compiles once)")
     parser.add_argument("--onnx", action="store_true", help="also time ONNX Runtime at batch 1 (exports the model)")
     parser.add_argument("--output", type=Path, default=RESULTS)
     args = parser.parse_args()

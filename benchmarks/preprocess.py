@@ -20,7 +20,7 @@ import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
@@ -43,6 +43,8 @@ CASES: list[tuple[str, str, str, str, dict[str, Any], int]] = [
     ("av1 raw csv + xml", "argoverse1", "argoverse1-raw", "vectornet.data.argoverse1", {}, 256),
     ("av2 val", "argoverse2", "argoverse2/val", "vectornet.data.argoverse2", {}, 256),
 ]
+# Issue 14's bars (scenes/s per worker), 5x the rates before it (274 and 78).
+GOALS: Final = {"av1-train tables": 500.0, "av1-train tables, targets=all": 200.0}
 
 
 def _maxrss_mb() -> float:
@@ -113,17 +115,20 @@ def _batch_speed(path: str, limit: int, batch_size: int = 64, iters: int = 50) -
     scenes = [sc for sc in source.load(source.keys()[:limit]) if isinstance(sc, Scenario)]
     samples = [s for sc in scenes for s in vectorize_scenario(sc, config)]
     store = SampleStore.from_samples(samples)
-    with tempfile.TemporaryDirectory() as out:
-        store.save(Path(out) / "part-000000.npz")
-        t0 = time.perf_counter()
-        store = SampleStore.load(out)
-        t_load = time.perf_counter() - t0
     rng = np.random.default_rng(0)
     batches = [rng.choice(len(store), batch_size, replace=False) for _ in range(iters)]
-    t0 = time.perf_counter()
-    for idx in batches:
-        store.batch(idx)
-    t_batch = time.perf_counter() - t0
+    timings: dict[str, float] = {}
+    # Inside the folder: a lazy store reads its part file at every batch.
+    with tempfile.TemporaryDirectory() as out:
+        store.save(Path(out) / "part-000000.npz")
+        for name, lazy in (("lazy", True), ("eager", False)):
+            t0 = time.perf_counter()
+            loaded = SampleStore.load(out, lazy=lazy)
+            timings[f"load_{name}"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            for idx in batches:
+                loaded.batch(idx)
+            timings[f"batch_{name}"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     for idx in batches[:10]:
         collate([store[int(i)] for i in idx])
@@ -132,9 +137,11 @@ def _batch_speed(path: str, limit: int, batch_size: int = 64, iters: int = 50) -
         "samples": len(store),
         "batch_size": batch_size,
         "mean_vectors_per_sample": float(store.num_vectors.mean()),
-        "store_batch_per_s": iters / t_batch,
+        "store_batch_per_s": iters / timings["batch_lazy"],
+        "eager_store_batch_per_s": iters / timings["batch_eager"],
         "collate_batch_per_s": 1 / t_collate,
-        "load_samples_per_s": len(store) / t_load,
+        "load_samples_per_s": len(store) / timings["load_lazy"],
+        "eager_load_samples_per_s": len(store) / timings["load_eager"],
     }
 
 
@@ -185,6 +192,13 @@ def main() -> None:
     (RESULTS / "preprocess.md").write_text(_markdown(results))
 
 
+def _goal(name: str, r: dict[str, Any]) -> str:
+    goal = GOALS.get(name)
+    if goal is None:
+        return ""
+    return f"≥ {goal:.0f}: {'met' if r['preprocess_scenes_per_s_per_worker'] >= goal else 'not met'}"
+
+
 def _fmt_load(load: Sequence[float]) -> str:
     return "/".join(f"{v:.1f}" for v in load)
 
@@ -196,29 +210,32 @@ def _markdown(results: dict[str, Any]) -> str:
         f"Machine: {results['machine']}; Python {results['python']}; up to {results['limit']} scenarios per format; "
         "one worker process (spawned per format). `python benchmarks/preprocess.py` regenerates this.",
         f"Load average (1/5/15 min) at start {_fmt_load(results['load_average_at_start'])}, "
-        f"at end {_fmt_load(results['load_average_at_end'])}: other jobs on the machine slow every number down.",
+        f"at end {_fmt_load(results['load_average_at_end'])}"
+        + (": other jobs on the machine slow every number down." if max(results["load_average_at_start"][0],
+           results["load_average_at_end"][0]) > 1.0 else " (an idle machine)."),
         "",
         "| case | scenes | samples/scene | vectors/sample | load scenes/s | vectorize scenes/s "
-        "| preprocess scenes/s/worker | preprocess peak RSS MB |",
-        "|---|---|---|---|---|---|---|---|",
+        "| preprocess scenes/s/worker | goal | preprocess peak RSS MB |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results["formats"].items():
         if "not_run" in r:
-            lines.append(f"| {name} | not run: {r['not_run']} | | | | | | |")
+            lines.append(f"| {name} | not run: {r['not_run']} | | | | | | | |")
             continue
         lines.append(
             f"| {name} | {r['scenarios']} | {r['samples_per_scenario']:.2f} | {r['mean_vectors']:.0f} "
             f"| {r['load_scenes_per_s']:.0f} | {r['vectorize_scenes_per_s']:.0f} "
-            f"| {r['preprocess_scenes_per_s_per_worker']:.0f} | {r['preprocess_peak_rss_mb']:.0f} |"
+            f"| {r['preprocess_scenes_per_s_per_worker']:.0f} | {_goal(name, r)} | {r['preprocess_peak_rss_mb']:.0f} |"
         )
     b = results.get("sample_store_batch")
     if b:
         lines += [
             "",
             f"SampleStore.batch at batch {b['batch_size']} on {b['samples']} AV1 samples "
-            f"({b['mean_vectors_per_sample']:.0f} vectors each): {b['store_batch_per_s']:.0f} batches/s "
-            f"(collate of the same samples: {b['collate_batch_per_s']:.0f} batches/s); "
-            f"store load {b['load_samples_per_s']:.0f} samples/s.",
+            f"({b['mean_vectors_per_sample']:.0f} vectors each): {b['store_batch_per_s']:.0f} batches/s read from the "
+            f"part file (lazy, the default), {b['eager_store_batch_per_s']:.0f} batches/s from RAM (eager); collate "
+            f"of the same samples: {b['collate_batch_per_s']:.0f} batches/s. Opening the store: "
+            f"{b['load_samples_per_s']:.0f} samples/s lazy, {b['eager_load_samples_per_s']:.0f} eager.",
         ]
     lines += [
         "",

@@ -105,8 +105,9 @@ def _add_model_args(p: argparse.ArgumentParser, *, required: bool = True) -> Non
                         "vectornet export")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where the model runs")
     p.add_argument("--runtime", default="torch", choices=RUNTIMES,
-                   help="torch: the checkpoint in PyTorch; onnxruntime: the exported .onnx in ONNX Runtime "
-                        "(pip install 'vectornet[onnx]'; fp32 only)")
+                   help="torch: the checkpoint in PyTorch; compiled: the checkpoint through torch.compile (needs a "
+                        "C++ compiler; compiles for 10-30 s, then the fastest on a CPU); onnxruntime: the exported "
+                        ".onnx in ONNX Runtime (pip install 'vectornet[onnx]'; fp32 only)")
 
 
 def _add_batch_size_arg(p: argparse.ArgumentParser) -> None:

@@ -7,8 +7,9 @@ not part of it. The graph's inputs are the :class:`~vectornet.data.sample.Batch`
 docs/model.md ("Export") describes both for a user who feeds the graph from another language. The file also
 carries the model config and the checkpoint's data protocol as metadata, so it stands alone.
 
-:func:`load_runtime` loads a model for a runtime: ``"torch"`` a checkpoint, ``"onnxruntime"`` an exported file,
-as an :class:`OnnxRuntimeModel` that is called like the model (``Batch -> Prediction``). ``onnx``, ``onnxscript``
+:func:`load_runtime` loads a model for a runtime: ``"torch"`` a checkpoint, ``"compiled"`` a checkpoint through
+``torch.compile`` (:class:`~vectornet.compiled.CompiledModel`), ``"onnxruntime"`` an exported file, as an
+:class:`OnnxRuntimeModel`; all three are called like the model (``Batch -> Prediction``). ``onnx``, ``onnxscript``
 and ``onnxruntime`` are the optional extra ``vectornet[onnx]``.
 """
 
@@ -27,12 +28,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from vectornet.compiled import CompiledModel
 from vectornet.data.sample import Batch, Sample, collate
 from vectornet.errors import CheckpointError, MissingExtraError
 from vectornet.model.vectornet import ModelConfig, Prediction, VectorNet
 from vectornet.vectorize.features import NUM_CATEGORIES
 
-RUNTIMES: Final = ("torch", "onnxruntime")
+RUNTIMES: Final = ("torch", "compiled", "onnxruntime")
 ONNX_FORMAT: Final = "vectornet-onnx-v1"
 # Opset 20: what torch 2.13's exporter emits; ONNX Runtime runs it from 1.17 on.
 OPSET: Final = 20
@@ -307,8 +309,8 @@ class OnnxRuntimeModel(nn.Module):
         return self._sessions[threads]
 
 
-# What load_runtime gives: both are called as ``model(batch) -> Prediction`` and carry their ``config``.
-ForecastModel = VectorNet | OnnxRuntimeModel
+# What load_runtime gives: each is called as ``model(batch) -> Prediction`` and carries its ``config``.
+ForecastModel = VectorNet | CompiledModel | OnnxRuntimeModel
 
 
 def load_runtime(
@@ -316,7 +318,8 @@ def load_runtime(
 ) -> tuple[ForecastModel, dict[str, Any]]:
     """The model at ``path`` for ``runtime``, in eval mode, and its checkpoint-like dict.
 
-    ``"torch"`` loads a checkpoint (:func:`~vectornet.train.checkpoint.load_model`); ``"onnxruntime"`` an
+    ``"torch"`` loads a checkpoint (:func:`~vectornet.train.checkpoint.load_model`), ``"compiled"`` the same
+    model wrapped in a :class:`~vectornet.compiled.CompiledModel` (compiled on its first call); ``"onnxruntime"`` an
     exported ``.onnx`` file as an :class:`OnnxRuntimeModel`, whose dict holds what the file records
     (``model_config``, and ``data_protocol`` where the checkpoint had one), so the checks that read a
     checkpoint's dict work on it too.
@@ -333,10 +336,11 @@ def load_runtime(
         raise ValueError(f"runtime must be one of {list(RUNTIMES)}, got {runtime!r}")
     p = Path(path)
     is_zip = p.is_file() and _starts_with(p, _ZIP_MAGIC)
-    if runtime == "torch":
+    if runtime in ("torch", "compiled"):
         if p.is_file() and not is_zip and p.suffix == ".onnx":
             raise CheckpointError(f"checkpoint {p}: an ONNX file; run it with --runtime onnxruntime")
-        return load_model(p, device)
+        model, checkpoint = load_model(p, device)
+        return (CompiledModel(model) if runtime == "compiled" else model), checkpoint
     if not p.is_file():
         raise CheckpointError(f"ONNX file {p}: file not found")
     if is_zip:

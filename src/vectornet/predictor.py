@@ -116,8 +116,9 @@ class Predictor:
     the cores that other processes keep busy.
 
     Args:
-        model: the model (a :class:`~vectornet.model.vectornet.VectorNet`, or the
-            :class:`~vectornet.export.OnnxRuntimeModel` of an exported one).
+        model: the model (a :class:`~vectornet.model.vectornet.VectorNet`, its
+            :class:`~vectornet.compiled.CompiledModel`, or the :class:`~vectornet.export.OnnxRuntimeModel` of an
+            exported one).
         protocol: the data protocol it was trained under; None for the defaults (``VectorizeConfig()``, the
             scenario's own history length).
         targets: which tracks of a scenario are forecast: ``"focal"``, ``"focal_and_scored"`` or ``"all"``.
@@ -172,8 +173,9 @@ class Predictor:
     ) -> Predictor:
         """Load the model of a checkpoint (``best.pt`` / ``last.pt``) and the data protocol it records.
 
-        With ``runtime="onnxruntime"``, ``path`` is the ``.onnx`` file of ``vectornet export`` instead, run by
-        ONNX Runtime (:func:`vectornet.export.load_runtime`).
+        With ``runtime="compiled"`` the model runs through ``torch.compile`` (compiled on the first batch, the
+        fastest runtime on a CPU); with ``runtime="onnxruntime"``, ``path`` is the ``.onnx`` file of
+        ``vectornet export`` instead, run by ONNX Runtime (:func:`vectornet.export.load_runtime`).
 
         Raises:
             CheckpointError: when the file is missing, unreadable or inconsistent (the message names it).

@@ -6,12 +6,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from vectornet.experiments.ablations import (
     TABLE2_CELLS,
     TABLE3_CELLS,
     AblationCell,
     ablation_grid,
+    cell_runs,
+    cells_by_key,
     find_cell,
     run_ablations,
 )
@@ -56,5 +59,28 @@ def test_run_ablations_trains_each_cell_on_the_same_samples(tiny_store: Any, tmp
     for cell in cells:
         metrics = find_cell(out, cell)
         assert metrics is not None and metrics["samples"] == 6 and np.isfinite(metrics["DE@3s"])
-        assert (tmp_path / cell.key / "metrics.csv").is_file()
+        assert (tmp_path / cell.key / "seed0" / "metrics.csv").is_file()
+    assert {r["seed"] for r in out["cells"]} == {0}
     assert find_cell(out, AblationCell()) is None
+
+
+def test_cells_are_named_by_key_in_grid_order() -> None:
+    keys = [TABLE3_CELLS[0].key, TABLE2_CELLS[0].key]
+    assert cells_by_key(keys) == [TABLE2_CELLS[0], TABLE3_CELLS[0]]
+    with pytest.raises(ValueError, match=r"unknown ablation cell\(s\) \['map_nc2'\]; the cells are \['none_nc0"):
+        cells_by_key(["map_nc2"])
+
+
+def _run(cell: AblationCell, seed: int | None, de3: float) -> dict[str, Any]:
+    run: dict[str, Any] = {"key": cell.key, "metrics": {"DE@3s": de3, "ADE": de3 / 2}}
+    return run if seed is None else {**run, "seed": seed}
+
+
+def test_a_cell_under_several_seeds_reads_as_their_mean() -> None:
+    cell, other = TABLE2_CELLS[1], TABLE2_CELLS[2]
+    # A cell written before seeds were recorded has the file's schedule seed.
+    results = {"schedule": {"seed": 3}, "cells": [_run(cell, 1, 4.0), _run(cell, None, 5.0), _run(other, 0, 9.0)]}
+    assert [r["seed"] for r in cell_runs(results, cell)] == [1, 3]
+    assert find_cell(results, cell) == {"ADE": 2.25, "DE@3s": 4.5}
+    assert find_cell(results, other) == {"ADE": 4.5, "DE@3s": 9.0}
+    assert cell_runs(results, TABLE2_CELLS[0]) == [] and find_cell(results, TABLE2_CELLS[0]) is None

@@ -10,7 +10,14 @@ import pytest
 
 from vectornet.experiments.baselines import PAPER_GRID, ConvNetCell, convnet_grid, run_baselines
 from vectornet.experiments.cli import main
-from vectornet.experiments.report import check_mergeable, merge_baselines, plot_curves, read_json, write_json
+from vectornet.experiments.report import (
+    check_mergeable,
+    merge_ablations,
+    merge_baselines,
+    plot_curves,
+    read_json,
+    write_json,
+)
 from vectornet.experiments.schedule import Schedule
 
 TINY = ["--dataset", "synthetic", "--synthetic-scenes", "1", "1", "--epochs", "1", "--batch-size", "8",
@@ -100,6 +107,38 @@ def test_merge_from_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "schedule.epochs: 1 in the file, 2 now" in capsys.readouterr().err
     assert main(["baselines", *TINY, *where, "--methods", "lstm"]) == 0
     assert set(json.loads((tmp_path / "res" / "synthetic-baselines.json").read_text())["methods"]) == {"LSTM ED"}
+
+
+def _ablations(cells: list[tuple[str, int, float]], *, seed: int = 0, epochs: int = 25,
+               command: str = "first") -> dict[str, Any]:
+    schedule = {"epochs": epochs, "seed": seed, "max_train_samples": None, "device": "cpu"}
+    return {"cells": [{"key": k, "seed": s, "metrics": {"DE@3s": v}} for k, s, v in cells], "schedule": schedule,
+            "val_samples": 10, "provenance": {"dataset": "argoverse1", "protocol": "p", "val_samples": 10,
+                                              "schedule": schedule, "command": command}}
+
+
+def test_ablation_merge_adds_seeds_and_cells_and_replaces_a_rerun() -> None:
+    first = _ablations([("none", 0, 4.5), ("map", 0, 4.2)])
+    first["cells"][1].pop("seed")  # written before cells recorded their seed: the file's schedule seed
+    second = _ablations([("map", 1, 4.1), ("map", 0, 4.0)], seed=1, command="second")
+    merged = merge_ablations(first, second, Path("a.json"))
+    assert [(r["key"], r["seed"], r["metrics"]["DE@3s"]) for r in merged["cells"]] == [
+        ("none", 0, 4.5), ("map", 1, 4.1), ("map", 0, 4.0)]
+    assert merged["schedule"]["seed"] == 0 and merged["provenance"]["command"] == "first"
+    assert [(a["command"], a["cells"]) for a in merged["additions"]] == [("second", ["map seed 1", "map seed 0"])]
+    with pytest.raises(ValueError, match=r"a\.json.*schedule\.epochs: 25 in the file, 8 now"):
+        merge_ablations(merged, _ablations([("map", 2, 4.0)], seed=2, epochs=8), Path("a.json"))
+
+
+def test_ablation_cells_and_seeds_from_the_command_line(tmp_path: Path) -> None:
+    where = ["--work-dir", str(tmp_path / "work"), "--output", str(tmp_path / "res")]
+    cell = "none_nc0_s3x64_g1x64"
+    assert main(["ablations", *TINY, *where, "--cells", cell]) == 0
+    assert main(["ablations", *TINY, *where, "--cells", cell, "map_nc0_s3x64_g1x64", "--seed", "1", "--merge"]) == 0
+    saved = json.loads((tmp_path / "res" / "synthetic-ablations.json").read_text())
+    assert [(r["key"], r["seed"]) for r in saved["cells"]] == [(cell, 0), (cell, 1), ("map_nc0_s3x64_g1x64", 1)]
+    assert (tmp_path / "work" / "runs" / "synthetic" / "ablations" / cell / "seed1" / "metrics.csv").is_file()
+    assert main(["ablations", *TINY, *where, "--cells", "map_nc3"]) == 2
 
 
 def test_curves_come_from_the_results_file_when_the_run_folders_are_gone(tmp_path: Path) -> None:

@@ -51,11 +51,19 @@ def test_table1_layout() -> None:
 
 def test_table2_layout_and_paper_numbers() -> None:
     rows = _rows(table2(RESULTS, ["argoverse1"]))
-    assert rows[0] == ["Context", "Node Compl.", *(f"Argoverse 1 {k}" for k in ("DE@1s", "DE@2s", "DE@3s", "ADE"))]
+    assert rows[0] == ["Context", "Node Compl.", *(f"Argoverse 1 {k}" for k in ("DE@1s", "DE@2s", "DE@3s", "ADE")),
+                       "seeds: DE@3s range Argoverse 1"]
     assert [r[:2] for r in rows[1:]] == [["none", "-"], ["map", "no"], ["map + agents", "no"], ["map", "yes"],
                                          ["map + agents", "yes"]]
     for i, (key, paper) in enumerate(TABLE2.items(), start=1):
         assert rows[i][4] == f"{3.0 + i - 1:.2f} / {paper['argoverse1'][2]:.2f}", key
+
+
+def test_table2_shows_the_mean_and_the_spread_over_seeds() -> None:
+    cells = [{"key": TABLE2_CELLS[1].key, "seed": s, "metrics": _metrics(v)} for s, v in ((0, 4.0), (1, 4.5))]
+    rows = _rows(table2({"argoverse1": {"ablations": {"cells": cells}}}, ["argoverse1"]))
+    assert rows[2][4].startswith("4.25 / ") and rows[2][-1] == "0, 1: 4.00-4.50"
+    assert rows[1][4].startswith("— / ") and rows[1][-1] == "-"
 
 
 def test_table3_layout() -> None:

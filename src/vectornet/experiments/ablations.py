@@ -2,12 +2,16 @@
 
 Every cell trains with the same data, seed and :class:`~vectornet.experiments.schedule.Schedule`; the
 context is applied at batch time to the one cache (:mod:`vectornet.experiments.context`). Table 3's
-(3, 64, 1, 64) row is Table 2's "map + agents, node completion" cell and runs once.
+(3, 64, 1, 64) row is Table 2's "map + agents, node completion" cell and runs once. A results file may hold a
+cell under several seeds (``ablations --merge``): the tables read their mean (:func:`find_cell`) and show the
+spread (:func:`cell_runs`).
 """
 
 from __future__ import annotations
 
 import logging
+import statistics
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -62,6 +66,19 @@ def ablation_grid() -> list[AblationCell]:
     return list(dict.fromkeys((*TABLE2_CELLS, *TABLE3_CELLS)))
 
 
+def cells_by_key(keys: list[str]) -> list[AblationCell]:
+    """The cells of :func:`ablation_grid` named by ``keys``, in grid order.
+
+    Raises:
+        ValueError: on a key that is not a cell of the grid (the message lists them).
+    """
+    grid = {c.key: c for c in ablation_grid()}
+    unknown = [k for k in keys if k not in grid]
+    if unknown:
+        raise ValueError(f"unknown ablation cell(s) {unknown}; the cells are {list(grid)}")
+    return [c for k, c in grid.items() if k in keys]
+
+
 def context_store(store: Any, context: Context) -> FilteredStore:
     """``store`` seen with only the polylines of ``context`` (plus the target's)."""
     return FilteredStore(store, keep_categories(context))
@@ -87,31 +104,41 @@ def train_cell(cell: AblationCell, train: Any, val: Any, schedule: Schedule, run
                              val_store=context_store(val, cell.context))
     last = result.history[-1]
     metrics = {k[len("val_"):]: float(v) for k, v in last.items() if k.startswith("val_")}
-    return {"cell": asdict(cell), "key": cell.key, "metrics": metrics, "run_dir": str(run_dir),
+    return {"cell": asdict(cell), "key": cell.key, "seed": schedule.seed, "metrics": metrics, "run_dir": str(run_dir),
             "params": count_parameters(result.model), "train_samples": len(data), "seconds": result.seconds,
             "history": curve(result.history)}
 
 
 def run_ablations(train: Any, val: Any, schedule: Schedule, run_root: Path, *, hz: float = 10.0,
                   cells: list[AblationCell] | None = None) -> dict[str, Any]:
-    """Train every cell of :func:`ablation_grid` (or ``cells``) under ``run_root/<cell key>``.
+    """Train every cell of :func:`ablation_grid` (or ``cells``) under ``run_root/<cell key>/seed<seed>``.
 
     Returns:
         ``{"cells": [per-cell results], "schedule": ..., "val_samples": n}``.
     """
     out = []
     for cell in cells if cells is not None else ablation_grid():
-        result = train_cell(cell, train, val, schedule, run_root / cell.key, hz=hz)
+        result = train_cell(cell, train, val, schedule, run_root / cell.key / f"seed{schedule.seed}", hz=hz)
         logger.info("ablation %s: DE@3s %.3f (%.0f s)", cell.key, result["metrics"].get("DE@3s", float("nan")),
                     result["seconds"])
         out.append(result)
     return {"cells": out, "schedule": schedule.to_dict(), "val_samples": len(val)}
 
 
-def find_cell(results: dict[str, Any], cell: AblationCell) -> dict[str, float] | None:
-    """The metrics of ``cell`` in :func:`run_ablations` output, or None when it was not run."""
-    for r in results.get("cells", []):
-        if r["key"] == cell.key:
-            metrics: dict[str, float] = r["metrics"]
-            return metrics
-    return None
+def cell_runs(results: Mapping[str, Any], cell: AblationCell) -> list[dict[str, Any]]:
+    """The results of ``cell`` in :func:`run_ablations` output, one per seed, by seed.
+
+    A cell written before seeds were recorded has the file's schedule seed.
+    """
+    default_seed = int(results.get("schedule", {}).get("seed", 0))
+    runs = [{**r, "seed": int(r.get("seed", default_seed))} for r in results.get("cells", []) if r["key"] == cell.key]
+    return sorted(runs, key=lambda r: r["seed"])
+
+
+def find_cell(results: Mapping[str, Any], cell: AblationCell) -> dict[str, float] | None:
+    """The metrics of ``cell`` in :func:`run_ablations` output (their mean over its seeds), or None when not run."""
+    runs = cell_runs(results, cell)
+    if not runs:
+        return None
+    names = set.intersection(*(set(r["metrics"]) for r in runs))
+    return {k: statistics.fmean(float(r["metrics"][k]) for r in runs) for k in sorted(names)}

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from vectornet.argparsing import EXIT_USAGE, ArgumentParser, HelpFormatter
+from vectornet.experiments.ablations import ablation_grid, cells_by_key
 from vectornet.experiments.baselines import METHODS, ConvNetCell, convnet_grid
 from vectornet.experiments.datasets import DATASETS, WAYMO_WINDOWS
 from vectornet.experiments.schedule import Schedule
@@ -45,6 +46,9 @@ _ABLATIONS_EXAMPLES: Final = """examples:
   # Tables 2 and 3 (9 distinct cells), same data, seed and schedule for every cell
   vectornet experiment ablations --dataset argoverse1 --epochs 2 --max-train-samples 2000
   vectornet experiment ablations --dataset waymo --epochs 25 --device cuda
+  # Table 2's cells at the paper's schedule under a second seed, as one-thread processes that merge their results
+  vectornet experiment ablations --epochs 25 --threads 1 --seed 1 --merge --cells none_nc0_s3x64_g1x64 &
+  vectornet experiment ablations --epochs 25 --threads 1 --seed 1 --merge --cells map_nc0_s3x64_g1x64 &
 """
 _FLOPS_EXAMPLES: Final = """examples:
   # Table 4: VectorNet per target and vs n targets, the R18 variants; a multiply-add is 2 FLOPs
@@ -129,6 +133,11 @@ def add_experiment_parser(subparsers: Any) -> None:
     p.add_argument("--dataset", default="argoverse1", choices=DATASETS, help="the dataset to run on")
     p.add_argument("--output", type=Path, default=DEFAULT_RESULTS, metavar="DIR",
                    help="results folder (<dataset>-ablations.json)")
+    p.add_argument("--cells", nargs="+", default=None, metavar="CELL",
+                   help="train only these cells (default: all 9): " + ", ".join(c.key for c in ablation_grid()))
+    p.add_argument("--merge", action="store_true",
+                   help="add the cells to <dataset>-ablations.json instead of replacing it: other cells, or the same "
+                        "cells under another --seed (the schedule must otherwise match the file's)")
 
     # FLOPs are counted on the paper's average scene: no data, training or threads.
     p = add("flops", "FLOPs and parameters of VectorNet and the ResNet-18 variants (Table 4)", _FLOPS_EXAMPLES)
@@ -196,7 +205,8 @@ def run_experiment(args: argparse.Namespace, argv: Sequence[str] | None = None) 
 
         print(format_table(out["methods"]))
     else:
-        out = report.run_dataset_ablations(setup, args.dataset)
+        cells = cells_by_key(args.cells) if args.cells else None
+        out = report.run_dataset_ablations(setup, args.dataset, cells, merge=args.merge)
         for r in out["cells"]:
             print(f"{r['key']}: " + ", ".join(f"{k}={v:.3f}" for k, v in r["metrics"].items() if k != "samples"))
     return 0

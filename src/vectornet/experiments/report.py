@@ -17,7 +17,7 @@ import math
 import os
 import platform
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -149,14 +149,19 @@ def _stores(setup: ExperimentSetup, dataset: str) -> tuple[Any, Any]:
 # Schedule fields that may differ between the runs merged into one baselines file: the training subset of
 # every method is recorded beside its metrics, and the device does not change what is computed.
 _MERGE_FREE: Final = frozenset({"max_train_samples", "convnet_max_train_samples", "device"})
+# Into one ablations file: every cell trains on the same training set, and each records its seed.
+_ABLATION_MERGE_FREE: Final = frozenset({"seed", "device"})
 
 
-def check_mergeable(existing: Mapping[str, Any], provenance: Mapping[str, Any], path: Path) -> None:
-    """Raise unless a run with ``provenance`` may be merged into the baselines file ``existing``.
+def check_mergeable(existing: Mapping[str, Any], provenance: Mapping[str, Any], path: Path,
+                    free: frozenset[str] = _MERGE_FREE) -> None:
+    """Raise unless a run with ``provenance`` may be merged into the results file ``existing``.
+
+    ``free`` are the schedule fields that may differ (by default a baselines file's: the training-subset sizes,
+    which are recorded per method).
 
     Raises:
-        ValueError: another dataset, protocol or validation set, or another schedule (beyond the
-            training-subset sizes, which are recorded per method).
+        ValueError: another dataset, protocol or validation set, or another schedule beyond ``free``.
     """
     # Compared as written to JSON, where a missing limit (None) reads back as NaN.
     old_p, new_p = _clean(existing["provenance"]), _clean(provenance)
@@ -164,9 +169,9 @@ def check_mergeable(existing: Mapping[str, Any], provenance: Mapping[str, Any], 
                 for k in ("dataset", "protocol", "val_samples") if old_p.get(k) != new_p.get(k)]
     old_s, new_s = old_p["schedule"], new_p["schedule"]
     problems += [f"schedule.{k}: {old_s.get(k)!r} in the file, {new_s.get(k)!r} now"
-                 for k in sorted((set(old_s) | set(new_s)) - _MERGE_FREE) if old_s.get(k) != new_s.get(k)]
+                 for k in sorted((set(old_s) | set(new_s)) - free) if old_s.get(k) != new_s.get(k)]
     if problems:
-        raise ValueError(f"{path}: cannot merge these baselines into the file, the runs differ in "
+        raise ValueError(f"{path}: cannot merge these results into the file, the runs differ in "
                          + "; ".join(problems) + " (write to another --output, or run without --merge)")
 
 
@@ -213,27 +218,65 @@ def run_dataset_baselines(setup: ExperimentSetup, dataset: str, *, merge: bool =
     out = run_baselines(train, val, setup.schedule, setup.work_dir / "runs" / dataset / "baselines",
                         dataset=dataset, cells=setup.convnet_cells, methods=setup.baseline_methods)
     out["provenance"] = _provenance(setup, dataset, train, val, time.perf_counter() - t0)
-    if not merge:
-        write_json(path, out)
-        return out
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.with_name(path.name + ".lock").open("w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if path.is_file():
-            out = merge_baselines(read_json(path), out, path)
-        write_json(path, out)
+    _write_merged(path, out, merge_baselines if merge else None)
     return out
 
 
-def run_dataset_ablations(setup: ExperimentSetup, dataset: str, cells: list[AblationCell] | None = None
-                          ) -> dict[str, Any]:
-    """Run the VectorNet ablations on ``dataset`` and write ``<results>/<dataset>-ablations.json``."""
+def merge_ablations(existing: Mapping[str, Any], new: Mapping[str, Any], path: Path) -> dict[str, Any]:
+    """``existing`` with the cells of ``new`` added (a cell and seed in both takes ``new``'s result).
+
+    Like :func:`merge_baselines`, the merged file keeps the first run's ``provenance`` and ``schedule`` (whose seed
+    is then the first run's; every cell records its own) and lists every later run under ``additions``.
+
+    Raises:
+        ValueError: the runs are not comparable (see :func:`check_mergeable`).
+    """
+    check_mergeable(existing, new["provenance"], path, _ABLATION_MERGE_FREE)
+    default_seed = int(existing["schedule"].get("seed", 0))
+    done = {(r["key"], int(r["seed"])) for r in new["cells"]}
+    kept = [{**r, "seed": int(r.get("seed", default_seed))} for r in existing["cells"]]
+    return {
+        "cells": [r for r in kept if (r["key"], r["seed"]) not in done] + list(new["cells"]),
+        "schedule": existing["schedule"],
+        "val_samples": existing["val_samples"],
+        "provenance": existing["provenance"],
+        "additions": [*existing.get("additions", []),
+                      {**new["provenance"], "cells": [f"{r['key']} seed {r['seed']}" for r in new["cells"]]}],
+    }
+
+
+def run_dataset_ablations(setup: ExperimentSetup, dataset: str, cells: list[AblationCell] | None = None, *,
+                          merge: bool = False) -> dict[str, Any]:
+    """Run the VectorNet ablations on ``dataset`` and write ``<results>/<dataset>-ablations.json``.
+
+    Args:
+        setup: data, schedule and output folders.
+        dataset: the dataset to run.
+        cells: the cells to train (default: the whole grid).
+        merge: add the cells to the file's instead of replacing it (see :func:`merge_ablations`), for cells or
+            seeds run as separate processes; runs merging into the same file at once are serialised by a lock.
+    """
+    path = results_path(setup.results_dir, dataset, ABLATIONS_JSON)
     train, val = _stores(setup, dataset)
+    if merge and path.is_file():  # before training, so a mismatch costs nothing
+        check_mergeable(read_json(path), _provenance(setup, dataset, train, val, 0.0), path, _ABLATION_MERGE_FREE)
     t0 = time.perf_counter()
     out = run_ablations(train, val, setup.schedule, setup.work_dir / "runs" / dataset / "ablations", cells=cells)
     out["provenance"] = _provenance(setup, dataset, train, val, time.perf_counter() - t0)
-    write_json(results_path(setup.results_dir, dataset, ABLATIONS_JSON), out)
+    _write_merged(path, out, merge_ablations if merge else None)
     return out
+
+
+def _write_merged(path: Path, out: dict[str, Any],
+                  merge: Callable[[Mapping[str, Any], Mapping[str, Any], Path], dict[str, Any]] | None) -> None:
+    """Write ``out`` to ``path``, merged into the file already there when ``merge`` is given (under a lock)."""
+    if merge is None:
+        write_json(path, out)
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.with_name(path.name + ".lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        write_json(path, merge(read_json(path), out, path) if path.is_file() else out)
 
 
 def run_flops(results_dir: Path, command: str = "") -> dict[str, Any]:
@@ -357,7 +400,8 @@ def _curves(res: Mapping[str, Any]) -> dict[str, list[dict[str, float]]]:
     runs: dict[str, tuple[list[dict[str, float]] | None, Path]] = {
         name: (base.get("histories", {}).get(name), Path(p)) for name, p in base.get("runs", {}).items()}
     for r in res.get("ablations", {}).get("cells", []):
-        runs[f"VectorNet {r['key']}"] = (r.get("history"), Path(r["run_dir"]))
+        name = f"VectorNet {r['key']}" + (f" seed {r['seed']}" if "seed" in r else "")
+        runs[name] = (r.get("history"), Path(r["run_dir"]))
     curves = {}
     for name, (history, run) in runs.items():
         if history:

@@ -11,7 +11,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any, Final
 
-from vectornet.experiments.ablations import TABLE2_CELLS, TABLE3_CELLS, find_cell
+from vectornet.experiments.ablations import TABLE2_CELLS, TABLE3_CELLS, cell_runs, find_cell
 from vectornet.experiments.paper import QUAD_KEYS, TABLE1, TABLE2, TABLE3, TABLE4, TABLE5, convnet_name, paper_dataset
 
 DATASET_LABELS: Final = {"waymo": "Waymo (in-house protocol)", "argoverse1": "Argoverse 1", "synthetic": "Synthetic"}
@@ -76,19 +76,34 @@ def table1(results: Results, datasets: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+def seed_spread(runs: Sequence[Mapping[str, Any]], key: str = "DE@3s") -> str:
+    """The seeds of a cell's runs and the range of ``key`` over them, e.g. ``"0, 1: 4.41-4.47"``."""
+    if not runs:
+        return "-"
+    seeds = ", ".join(str(r["seed"]) for r in runs)
+    values = [float(r["metrics"][key]) for r in runs if key in r["metrics"]]
+    if len(values) < 2:
+        return seeds
+    return f"{seeds}: {min(values):.2f}-{max(values):.2f}"
+
+
 def table2(results: Results, datasets: Sequence[str]) -> str:
-    """Table 2: context x node completion."""
+    """Table 2: context x node completion; each of ours is the mean over its seeds, whose DE@3s range is shown."""
     ds = _ordered(datasets)
-    lines = _header(["Context", "Node Compl.", *_quad_columns(ds)])
+    lines = _header(["Context", "Node Compl.", *_quad_columns(ds),
+                     *(f"seeds: DE@3s range {DATASET_LABELS.get(d, d)}" for d in ds)])
     for c in TABLE2_CELLS:
         context = c.context.replace("+", " + ")
         nc = "-" if c.context == "none" else ("yes" if c.node_completion else "no")
         cells = [context, nc]
+        spreads = []
         for d in ds:
-            ours = find_cell(results.get(d, {}).get("ablations", {}), c)
+            ablations = results.get(d, {}).get("ablations", {})
+            ours = find_cell(ablations, c)
             paper = TABLE2[(c.context, c.node_completion)][paper_dataset(d)]
             cells += [cell(ours.get(k) if ours else None, paper[i]) for i, k in enumerate(QUAD_KEYS)]
-        lines.append(_row(cells))
+            spreads.append(seed_spread(cell_runs(ablations, c)))
+        lines.append(_row([*cells, *spreads]))
     return "\n".join(lines)
 
 
