@@ -38,7 +38,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from vectornet.compiled import COMPILE_OPTIONS, CompiledModel
-from vectornet.cpu import SMALL_BATCH_VECTORS, BusyCores, retain_freed_memory, threads_for, torch_threads
+from vectornet.cpu import SMALL_BATCH_VECTORS, BusyCores, cpu_name, retain_freed_memory, threads_for, torch_threads
 from vectornet.data.paper_scene import paper_average_sample
 from vectornet.data.sample import Batch, collate
 from vectornet.losses import vectornet_loss
@@ -249,10 +249,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         latencies.update({f"{runtime}_{t}_threads": (figures or {})[f"batch1_latency_ms_{t}_threads"]
                           for t in args.threads if figures})
     fastest = min(latencies, key=latencies.__getitem__)
+    throughputs = {f"eager_{t}_threads": r["inference_targets_per_s"] for t, r in by_threads.items()}
+    if fast:
+        throughputs.update({f"compiled_{t}_threads": fast[f"inference_targets_per_s_{t}_threads"]
+                            for t in args.threads})
+    best_inference = max(throughputs, key=throughputs.__getitem__)
     model = VectorNet(MODEL).eval()
     return {
         "train_targets_per_s": max(r["train_targets_per_s"] for r in by_threads.values()),
-        "inference_targets_per_s": max(r["inference_targets_per_s"] for r in by_threads.values()),
+        "inference_targets_per_s": throughputs[best_inference],
+        "inference_runtime": best_inference,
         "batch1_latency_ms": latencies[fastest],
         "batch1_latency_runtime": fastest,
         "by_threads": by_threads,
@@ -270,10 +276,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "model": MODEL.to_dict(),
             "batch": args.batch, "threads": args.threads, "repeats": args.repeats, "inner": args.inner,
             "compile": args.compile, "compile_options": COMPILE_OPTIONS, "onnx": args.onnx,
-            "retain_freed_memory": retained,
-            "torch": torch.__version__, "python": platform.python_version(), "machine": platform.processor() or
-            platform.machine(), "cpu_count": os.cpu_count(), "load_average_before": load_before,
-            "load_average_after": os.getloadavg(),
+            "retain_freed_memory": retained, "torch": torch.__version__, "python": platform.python_version(),
+            "machine": platform.machine(), "cpu": cpu_name(), "cpu_count": os.cpu_count(),
+            "load_average_before": load_before, "load_average_after": os.getloadavg(),
             "scene": "paper_average_sample: 17 map polylines / 205 vectors, 59 agent polylines / 590 vectors",
         },
     }
@@ -293,7 +298,10 @@ def markdown(result: dict[str, Any]) -> str:
                   "matmul peak below is that load's): every figure is slower than on an idle machine, and the "
                   "reference was measured on an idle one. Compare figures of this run with each other.", ""]
     lines += [
-        "Best over the thread counts (and runtimes, for the latency) tried; per-thread figures in model_speed.json.",
+        f"CPU: {setup.get('cpu', setup['machine'])}, {setup['cpu_count']} cores. The reference was measured on the "
+        "project's earlier development machine (a 2-core Intel Xeon @ 2.00GHz, AVX-512 without bf16), so where this "
+        "CPU differs the ratios compare across machines.", "",
+        "Best over the thread counts (and, for inference, the runtimes) tried; per-thread figures in model_speed.json.",
         "", "| figure | ours | reference | goal (5x) | vs reference | goal met |", "|---|---|---|---|---|---|",
     ]
     for label, key, fmt in rows:
@@ -303,7 +311,8 @@ def markdown(result: dict[str, Any]) -> str:
         met = ours <= goal if lower else ours >= goal
         lines.append(f"| {label} | {fmt.format(ours)} | {ref:g} | {goal:g} | {speedup:.1f}x | "
                      f"{'yes' if met else 'no'} |")
-    lines += ["", f"Fastest batch-1 runtime: {result['batch1_latency_runtime']}.", "",
+    lines += ["", f"Fastest batch-1 runtime: {result['batch1_latency_runtime']}; fastest batch-64 inference: "
+              f"{result.get('inference_runtime', 'eager')}.", "",
               "| threads | train targets/s | inference targets/s | batch-1 ms | inference % of matmul peak "
               "| bf16 inference targets/s | bf16 batch-1 ms |", "|---|---|---|---|---|---|---|"]
     for threads, r in result["by_threads"].items():

@@ -24,6 +24,8 @@ from typing import Any, Final
 
 import numpy as np
 
+from vectornet.cpu import cpu_name
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -160,7 +162,7 @@ def main() -> None:
     args = parser.parse_args()
     ctx = multiprocessing.get_context("spawn")
     results: dict[str, Any] = {
-        "machine": f"{platform.processor() or platform.machine()}, {multiprocessing.cpu_count()} cores",
+        "machine": f"{platform.machine()} {cpu_name()}, {multiprocessing.cpu_count()} cores",
         "python": platform.python_version(),
         "limit": args.limit,
         "load_average_at_start": os.getloadavg(),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -156,13 +157,25 @@ _FAULTS = textwrap.dedent("""
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
 def test_retained_memory_is_reused_without_page_faults() -> None:
-    out = subprocess.run([sys.executable, "-c", _FAULTS], capture_output=True, text=True, check=True)
+    # glibc's default threshold moves with what was freed before (so the baseline would depend on the history of
+    # the process); fixed at glibc's initial 128 KiB, every 12 MB tensor is mapped and unmapped before the call.
+    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "131072"}
+    out = subprocess.run([sys.executable, "-c", _FAULTS], capture_output=True, text=True, check=True, env=env)
     before, after = (int(n) for n in out.stdout.split())
-    # 48 MB is ~12,000 pages a round when it is returned to the OS and faulted back in.
-    assert before > 10_000 and after < before / 20, (before, after)
+    # 48 MB is ~12,000 pages a round when it is returned to the OS and faulted back in: ten rounds before the call.
+    # After it the heap holds the tensors; it may still grow once during the ten rounds (one round of faults).
+    assert before > 100_000 and after <= before / 8, (before, after)
 
 
 def test_retain_freed_memory_is_a_no_op_outside_linux(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(cpu, "_retained", False)
     monkeypatch.setattr(sys, "platform", "darwin")
     assert not retain_freed_memory()
+
+
+def test_the_cpu_is_named_as_the_kernel_names_it() -> None:
+    cpuinfo = Path("/proc/cpuinfo")
+    names = [ln.split(":", 1)[1].strip() for ln in cpuinfo.read_text().splitlines()
+             if ln.startswith("model name")] if cpuinfo.is_file() else []
+    name = cpu.cpu_name()
+    assert name and (not names or name == names[0])

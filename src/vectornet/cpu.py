@@ -46,6 +46,20 @@ _CLOCK_TICKS: Final = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 10
 _retained = False
 
 
+def cpu_name() -> str:
+    """The processor's model name (``/proc/cpuinfo`` on Linux), else what :mod:`platform` knows.
+
+    Benchmarks and results record it: timings and speed ratios only compare on the same processor.
+    """
+    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as f:
+        for line in f:
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    import platform
+
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
 def retain_freed_memory() -> bool:
     """Keep up to :data:`RETAINED_BYTES` of freed memory for reuse instead of returning it to the OS (glibc).
 

@@ -24,6 +24,7 @@ from typing import Any, Final
 
 import torch
 
+from vectornet.cpu import cpu_name
 from vectornet.experiments.ablations import TABLE2_CELLS, AblationCell, find_cell, run_ablations
 from vectornet.experiments.baselines import METHODS, ConvNetCell, run_baselines
 from vectornet.experiments.datasets import dataset_spec, load_dataset
@@ -88,7 +89,7 @@ class ExperimentSetup:
 def hardware() -> str:
     """One line describing the machine and the device of the runs."""
     gpu = f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ", no GPU"
-    return (f"{platform.machine()} {platform.processor() or 'CPU'}, {os.cpu_count()} cores{gpu}; "
+    return (f"{platform.machine()} {cpu_name()}, {os.cpu_count()} cores{gpu}; "
             f"torch {torch.__version__}, {torch.get_num_threads()} threads")
 
 
