@@ -12,7 +12,9 @@ own validation cache (re-measured here, not read from the log), its seed, its wh
 best epoch and the per-epoch validation curve, and each cache's preprocess manifest (input folder, format and
 vectorization config), so the numbers can be traced to the data and the command that produced them. Each group
 also gets the mean, minimum and maximum over its seeds, and how much lower (relatively) the first group's mean DE@3s is
-than its own.
+than its own. ``--merge`` adds the runs to the groups of an existing ``--output`` (a seed recorded again replaces
+the file's), so seeds trained in different sessions, whose run folders are gone, stay in one file; each run records
+the hardware it was re-measured on.
 """
 
 from __future__ import annotations
@@ -30,8 +32,9 @@ from typing import Any, Final
 
 import torch
 
+from vectornet.cpu import cpu_name
 from vectornet.data.cache import SampleStore
-from vectornet.experiments.report import write_json
+from vectornet.experiments.report import read_json, write_json
 from vectornet.train.checkpoint import load_model
 from vectornet.train.config import load_config
 from vectornet.train.evaluate import evaluate_constant_velocity, evaluate_model, headline_metrics
@@ -77,7 +80,26 @@ def record_run(run_dir: Path, checkpoint: str = "best") -> dict[str, Any]:
         "train_data": [_manifest(c) for c in _as_list(config.data.train)],
         "val_data": _manifest(val),
         "curve": curve,
+        "hardware": _hardware(),
     }
+
+
+def _hardware() -> str:
+    return f"{platform.machine()} {cpu_name()}, {os.cpu_count()} cores; torch {torch.__version__}"
+
+
+def _group(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    ordered = sorted(runs, key=lambda r: int(r["seed"]))
+    return {"seeds": [r["seed"] for r in ordered], "summary": _summary(ordered), "runs": ordered}
+
+
+def merge_groups(existing: dict[str, Any], new: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """The groups of a recorded file with ``new`` runs added by group; a seed in both takes the new run."""
+    groups = {name: list(group["runs"]) for name, group in existing.get("groups", {}).items()}
+    for name, runs in new.items():
+        seeds = {r["seed"] for r in runs}
+        groups[name] = [r for r in groups.get(name, []) if r["seed"] not in seeds] + runs
+    return {name: _group(runs) for name, runs in groups.items()}
 
 
 def _summary(runs: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -96,27 +118,36 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads for the re-evaluation")
     parser.add_argument("--checkpoint", choices=("best", "last"), default="best",
                         help="which checkpoint of each run to re-measure (last: the end of the schedule)")
+    parser.add_argument("--merge", action="store_true",
+                        help="add the runs to the groups already in --output (a seed recorded again is replaced)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    groups: dict[str, Any] = {}
+    recorded: dict[str, list[dict[str, Any]]] = {}
     for name, *dirs in args.group:
         if not dirs:
             parser.error(f"--group {name} names no run folder")
-        runs = [record_run(Path(d), args.checkpoint) for d in dirs]
-        groups[name] = {"seeds": [r["seed"] for r in runs], "summary": _summary(runs), "runs": runs}
+        recorded[name] = [record_run(Path(d), args.checkpoint) for d in dirs]
+    existing = read_json(args.output) if args.merge and args.output.is_file() else {}
+    groups = merge_groups(existing, recorded)
     first = next(iter(groups.values()))
     reference = first["summary"]["DE@3s"]["mean"]
     for group in groups.values():
         group["first_group_DE@3s_reduction"] = 1.0 - reference / group["summary"]["DE@3s"]["mean"]
     val = first["runs"][0]["config"]["data"]["val"]
     baseline = headline_metrics(evaluate_constant_velocity(SampleStore.load(str(val))).compute())
+    recorded_by = " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])])
+    old = existing.get("provenance", {})
     result = {
         "groups": groups,
         "constant_velocity": {"val_data": str(val), "metrics": baseline},
         "provenance": {
-            "commands": args.command,
-            "recorded_by": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
-            "hardware": f"{platform.machine()} CPU, {os.cpu_count()} cores; torch {torch.__version__}",
+            "commands": list(dict.fromkeys([*old.get("commands", []), *args.command])),
+            "recorded_by": old.get("recorded_by", recorded_by),
+            "hardware": old.get("hardware", _hardware()),
+            **({"additions": [*old.get("additions", []), {"recorded_by": recorded_by, "hardware": _hardware(),
+                                                          "groups": {k: [r["seed"] for r in v]
+                                                                     for k, v in recorded.items()}}]}
+               if existing else {}),
         },
     }
     write_json(args.output, result)

@@ -222,3 +222,18 @@ def test_record_runs_re_measures_each_seed_and_records_its_provenance(tmp_path: 
         1 - group["summary"]["DE@3s"]["mean"] / none)
     assert result["provenance"]["commands"] == ["the training command"]
     assert set(result["constant_velocity"]["metrics"]) >= {"ADE", "DE@1s", "DE@2s", "DE@3s"}
+    assert first["hardware"]
+
+    # Seeds recorded in two calls (their run folders need not both exist at once) make the same group.
+    merged_path = tmp_path / "merged.json"
+    assert record.main(["--output", str(merged_path), "--group", "vectornet", str(runs["map", 1]),
+                        "--command", "c1"]) == 0
+    assert record.main(["--output", str(merged_path), "--merge", "--group", "vectornet", str(runs["map", 0]),
+                        "--group", "no_context", str(runs["none", 0]), "--command", "c2"]) == 0
+    merged = json.loads(merged_path.read_text())
+    assert merged["groups"]["vectornet"]["seeds"] == [0, 1]
+    assert merged["groups"]["vectornet"]["summary"] == group["summary"]
+    assert merged["groups"]["no_context"]["first_group_DE@3s_reduction"] == pytest.approx(
+        result["groups"]["no_context"]["first_group_DE@3s_reduction"])
+    assert merged["provenance"]["commands"] == ["c1", "c2"]
+    assert merged["provenance"]["additions"][0]["groups"] == {"vectornet": [0], "no_context": [0]}
