@@ -278,3 +278,72 @@ def test_without_positioned_reads_a_cache_loads_into_memory(
     store = SampleStore.load(_parts(tmp_path, samples))
     assert not store.lazy
     _assert_batch_equal(store.batch([7, 0]), collate([samples[7], samples[0]]))
+
+
+def _malformed(arrays: dict[str, np.ndarray], name: str) -> np.ndarray:
+    a = arrays[name]
+    if name in ("history_valid", "future_valid"):
+        return a[:-1]  # one sample short
+    if name == "polyline_id_xy":
+        return np.zeros((a.shape[0], 3), a.dtype)
+    if name == "vector_polyline":
+        return a[:, None]
+    return a[:, :-1]  # history: one step fewer than history_valid
+
+
+@pytest.mark.parametrize("name", ["history_valid", "future_valid", "polyline_id_xy", "vector_polyline", "history"])
+@pytest.mark.parametrize("lazy", [True, False])
+def test_a_malformed_part_is_refused_at_load_naming_it(
+    tmp_path: Path, samples: list[Sample], name: str, lazy: bool
+) -> None:
+    path = tmp_path / "part-000000.npz"
+    SampleStore.from_samples(samples).save(path)
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {n: z[n] for n in z.files}
+    np.savez(path, **{**arrays, name: _malformed(arrays, name)})
+    with pytest.raises(ValueError, match=r"part-000000\.npz: inconsistent sample store arrays"):
+        SampleStore.load(tmp_path, lazy=lazy)
+
+
+def test_a_part_replaced_while_it_is_loaded_is_refused(
+    tmp_path: Path, samples: list[Sample], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "part-000000.npz"
+    SampleStore.from_samples(samples).save(path)
+    file_segment = cache_module._file_segment
+
+    def replaced_first(*args: object, **kwargs: object) -> object:
+        SampleStore.from_samples(samples[::-1]).save(path)  # the same row totals, other samples' boundaries
+        return file_segment(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(cache_module, "_file_segment", replaced_first)
+    store = SampleStore.load_file(path)
+    with pytest.raises(ValueError, match=r"part-000000\.npz: sample store part changed since it was loaded"):
+        store.batch([0])
+
+
+def test_an_object_array_is_never_written(tmp_path: Path, samples: list[Sample]) -> None:
+    store = SampleStore.from_samples(samples)
+    ix = store._ix
+    pickled = dataclasses.replace(ix, columns={**ix.columns, "track_ids": ix.columns["track_ids"].astype(object)})
+    with pytest.raises(ValueError, match=r"part-000000\.npz: refusing to write object arrays \['track_ids'\]"):
+        SampleStore(pickled, store._segments).save(tmp_path / "part-000000.npz")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "change",
+    [np.asfortranarray, lambda a: a.astype(a.dtype.newbyteorder("S")), lambda a: a.astype(np.float64)],
+    ids=["fortran-order", "other-byte-order", "other-dtype"],
+)
+def test_a_member_that_cannot_be_read_in_place_is_loaded_into_memory(
+    tmp_path: Path, samples: list[Sample], change: object
+) -> None:
+    path = tmp_path / "part-000000.npz"
+    SampleStore.from_samples(samples).save(path)
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {n: z[n] for n in z.files}
+    np.savez(path, **{**arrays, "vectors": change(arrays["vectors"])})  # type: ignore[operator]
+    store = SampleStore.load(tmp_path)
+    assert not store.lazy
+    _assert_batch_equal(store.batch([6, 2, 0]), collate([samples[i] for i in (6, 2, 0)]))

@@ -309,10 +309,11 @@ def _check_consistent(a: _Arrays, where: str) -> None:
         and int(a.polyline_offsets[-1]) == a.polyline_category.shape[0] == a.polyline_id_xy.shape[0]
         and int(a.vector_offsets[0]) == 0 == int(a.polyline_offsets[0])
         and bool((np.diff(a.vector_offsets) >= 0).all() and (np.diff(a.polyline_offsets) >= 0).all())
-        and a.vectors.ndim == 2
-        and a.vectors.shape[1] == NUM_FEATURES
-        and all(getattr(a, f).shape[0] == n for f in ("history", "future", "origin", "heading", "scenario_ids"))
-        and a.track_ids.shape[0] == n
+        and all(getattr(a, c).shape[1:] == _ROW_SHAPES[c] for c in _RAGGED)
+        and all(getattr(a, f).shape[:1] == (n,) for f in _PER_SAMPLE)
+        and a.history.shape[2:] == (2,) == a.future.shape[2:]
+        and a.history_valid.shape == a.history.shape[:2]
+        and a.future_valid.shape == a.future.shape[:2]
     )
     if not ok:
         raise ValueError(f"{where}: inconsistent sample store arrays (offsets or lengths do not match)")
@@ -385,24 +386,23 @@ def _member_header(f: BinaryIO, info: zipfile.ZipInfo) -> _Header | None:
     return _Header(tuple(shape), np.dtype(dtype), bool(fortran), f.tell(), start + info.file_size)
 
 
-def _file_segment(path: Path, vector_rows: int, polyline_rows: int) -> _FileSegment | None:
-    """The part's ragged columns left in the file, or None when one cannot be read in place (then load it)."""
+def _file_segment(f: BinaryIO, path: str, vector_rows: int, polyline_rows: int) -> _FileSegment | None:
+    """The ragged columns left in part ``f`` (at ``path``), or None when one cannot be read in place (then load it)."""
     if not LAZY_READS:
         return None
     offsets: dict[str, int] = {}
-    with open(path, "rb") as f:
-        members = {info.filename: info for info in zipfile.ZipFile(f).infolist()}
-        for c in _RAGGED:
-            info = members.get(f"{c}.npy")
-            h = None if info is None else _member_header(f, info)
-            rows = vector_rows if c in _VECTOR_COLUMNS else polyline_rows
-            if (h is None or h.fortran or h.dtype != _DTYPES[c] or h.shape != (rows, *_ROW_SHAPES[c])
-                    or h.end - h.offset != rows * _ROW_BYTES[c]):
-                return None
-            offsets[c] = h.offset
-        stamp = _stamp(os.fstat(f.fileno()))
+    members = {info.filename: info for info in zipfile.ZipFile(f).infolist()}
+    for c in _RAGGED:
+        info = members.get(f"{c}.npy")
+        h = None if info is None else _member_header(f, info)
+        rows = vector_rows if c in _VECTOR_COLUMNS else polyline_rows
+        if (h is None or h.fortran or h.dtype != _DTYPES[c] or h.shape != (rows, *_ROW_SHAPES[c])
+                or h.end - h.offset != rows * _ROW_BYTES[c]):
+            return None
+        offsets[c] = h.offset
+    stamp = _stamp(os.fstat(f.fileno()))
     num_rows = {c: vector_rows if c in _VECTOR_COLUMNS else polyline_rows for c in _RAGGED}
-    return _FileSegment(str(path), offsets, num_rows, stamp)
+    return _FileSegment(path, offsets, num_rows, stamp)
 
 
 class SampleStore:
@@ -517,6 +517,10 @@ class SampleStore:
         arrays["format_version"] = np.array(FORMAT_VERSION, dtype=np.int64)
         if self._protocol is not None:
             arrays[_PROTOCOL_KEY] = np.array(self._protocol.to_json(), dtype=np.str_)
+        # np.savez pickles object arrays, and the older numpy this project allows (1.24, 1.25) takes no allow_pickle.
+        pickled = sorted(name for name, a in arrays.items() if a.dtype.hasobject)
+        if pickled:
+            raise ValueError(f"{path}: refusing to write object arrays {pickled} (they would be pickled)")
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         try:
             with os.fdopen(fd, "wb") as f:
@@ -538,12 +542,14 @@ class SampleStore:
         path = Path(path)
         segment: _FileSegment | None = None
         try:
-            with np.load(path, allow_pickle=False) as z:
+            # One open file for the columns read now and those left in it: a part replaced meanwhile is refused later.
+            with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
                 names = set(z.files)
                 contents = {name: z[name] for name in names - set(_RAGGED)}
                 rows = _ragged_rows(contents)
                 if lazy and rows is not None:
-                    segment = _file_segment(path, *rows)
+                    # Absolute: a later batch (or a spawned worker) may run in another working directory.
+                    segment = _file_segment(f, str(path.absolute()), *rows)
                 if segment is None:
                     contents.update({c: z[c].astype(_DTYPES[c], copy=False) for c in _RAGGED if c in names})
         except (OSError, EOFError, ValueError, zipfile.BadZipFile, struct.error) as e:
