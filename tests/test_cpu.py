@@ -7,6 +7,7 @@ import subprocess
 import sys
 import textwrap
 from collections.abc import Iterator
+from contextlib import nullcontext
 from pathlib import Path
 
 import pytest
@@ -40,15 +41,22 @@ def test_threads_for_small_and_large_batches_and_busy_cores(monkeypatch: pytest.
 
 
 class _FakeMachine:
-    """A /proc/stat file, a clock and this process's CPU time, all set by hand."""
+    """A /proc/stat file of four CPUs, a clock and this process's CPU time, all set by hand."""
 
     def __init__(self, path: Path) -> None:
         self.path, self.now, self.own = path, 0.0, 0.0
         self.write(busy_ticks=0)
 
-    def write(self, busy_ticks: int) -> None:
-        # user nice system idle iowait irq softirq steal guest guest_nice; busy split over user and system.
-        self.path.write_text(f"cpu  {busy_ticks // 2} 0 {busy_ticks - busy_ticks // 2} 99999 7 0 0 0 0 0\ncpu0 1 2 3\n")
+    def write(self, busy_ticks: int, *, others: int = 0) -> None:
+        """``busy_ticks`` on CPUs 0 and 1, ``others`` on each of CPUs 2 and 3; the first line is their sum."""
+
+        def line(name: str, busy: int) -> str:
+            # user nice system idle iowait irq softirq steal guest guest_nice; busy split over user and system.
+            return f"{name} {busy // 2} 0 {busy - busy // 2} 99999 7 0 0 0 0 0\n"
+
+        per_cpu = [busy_ticks // 2, busy_ticks - busy_ticks // 2, others, others]
+        self.path.write_text(line("cpu ", sum(per_cpu)) + "".join(line(f"cpu{i}", b) for i, b in enumerate(per_cpu))
+                             + "intr 1 2 3\n")
 
 
 def test_busy_cores_counts_other_processes_only(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -72,11 +80,33 @@ def test_busy_cores_counts_other_processes_only(tmp_path: Path, monkeypatch: pyt
     assert busy.update() == pytest.approx(0.0)
 
 
+def test_busy_cores_counts_only_the_cpus_this_process_may_use(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A container or taskset allows CPUs 0 and 1 of four: work on CPUs 2 and 3 takes no core from its threads.
+    monkeypatch.setattr(cpu, "_allowed_cpus", lambda: frozenset({0, 1}))
+    assert cpu._available_cores() == 2
+    machine = _FakeMachine(tmp_path / "stat")
+    monkeypatch.setattr(BusyCores, "_clock", staticmethod(lambda: machine.now))
+    monkeypatch.setattr(BusyCores, "_process_seconds", staticmethod(lambda: machine.own))
+    busy = BusyCores(window_s=0.25, stat_path=str(machine.path))
+    ticks = cpu._CLOCK_TICKS
+    machine.now, machine.own = 1.0, 0.5
+    machine.write(busy_ticks=int(0.5 * ticks), others=ticks)
+    assert busy.update() == pytest.approx(0.0)
+    machine.now = 2.0
+    machine.write(busy_ticks=int(1.5 * ticks), others=2 * ticks)
+    assert busy.update() == pytest.approx(1.0)
+
+
 def test_busy_cores_without_proc_stat_is_zero(tmp_path: Path) -> None:
     busy = BusyCores(stat_path=str(tmp_path / "missing"))
     assert busy.update() == 0.0
-    (tmp_path / "garbled").write_text("cpu  a b c\n")
-    assert BusyCores(stat_path=str(tmp_path / "garbled")).update() == 0.0
+    (tmp_path / "garbled").write_text("cpu  a b c\ncpu0 1 2 x 4 5 6 7 8\n")
+    (tmp_path / "short").write_text("cpu  1 2 3 4 5 6 7 8\ncpu0 1 2 3\n")
+    (tmp_path / "no-cpus").write_text("cpu  1 2 3 4 5 6 7 8\nintr 1 2 3\n")
+    for name in ("missing", "garbled", "short", "no-cpus"):
+        unreadable = BusyCores(stat_path=str(tmp_path / name))
+        assert unreadable._sample() is None, name
+        assert unreadable.update() == 0.0
     with pytest.raises(ValueError, match="window_s must be > 0, got 0"):
         BusyCores(window_s=0.0)
 
@@ -133,6 +163,16 @@ def test_run_model_picks_threads_per_batch_and_load(
     assert len(outputs) == 3
     assert model.seen == [1, large_threads, 1]
     assert torch.get_num_threads() == 2
+
+
+@pytest.mark.usefixtures("two_threads")
+def test_run_model_off_the_cpu_keeps_the_thread_count(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A Predictor passes its BusyCores on every device; the policy is the CPU's ("meta" stands in for a GPU).
+    monkeypatch.setattr("vectornet.train.evaluate.precision_autocast", lambda device, precision: nullcontext())
+    model = _ThreadRecorder()
+    batch = collate([paper_average_sample(0)])
+    assert len(list(run_model(model, [batch], device=torch.device("meta"), busy=_Busy(0.0)))) == 1
+    assert model.seen == [2]
 
 
 # Four 12 MB buffers freed together leave 48 MB free at the top of the heap: above glibc's own trim threshold

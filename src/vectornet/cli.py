@@ -273,7 +273,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     base = args.config if args.config is not None else (saved if args.resume and saved.is_file() else None)
     config = load_config(base, overrides)
     result = train(config, args.run_dir, resume=args.resume)
-    best = f", best val DE@3s {result.best_metric:.3f} m" if result.best_metric is not None else ""
+    best = f", best val {result.best_metric_name} {result.best_metric:.3f} m" if result.best_metric is not None else ""
     logger.info("trained %d epochs in %.0f s%s; checkpoints in %s", result.epochs_completed, result.seconds,
                 best, result.run_dir)
     return 0

@@ -101,15 +101,23 @@ def threads_for(num_vectors: int, max_threads: int, busy_cores: float = 0.0) -> 
     return max(1, min(max_threads, free))
 
 
+def _allowed_cpus() -> frozenset[int] | None:
+    """The CPUs this process may run on (a container's or taskset's subset); None where the OS does not say."""
+    return frozenset(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+
+
 def _available_cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    cpus = _allowed_cpus()
+    return len(cpus) if cpus is not None else os.cpu_count() or 1
 
 
 class BusyCores:
-    """How many cores other processes kept busy lately: the machine's busy CPU time less this process's.
+    """How many cores other processes kept busy lately: the busy CPU time of the allowed CPUs less this process's.
 
     Read from ``/proc/stat`` (Linux) at most every ``window_s`` seconds, so that its 10 ms ticks average out;
     between reads, and where ``/proc/stat`` cannot be read (0 then), :meth:`update` returns the last estimate.
+    Only the CPUs this process may run on count (those of its affinity, as in :func:`threads_for`): in a container
+    given 2 of a host's 64 cores, work on the other 62 takes no core from its threads.
     """
 
     def __init__(self, window_s: float = 0.25, stat_path: str = "/proc/stat") -> None:
@@ -118,6 +126,7 @@ class BusyCores:
         self.window_s = window_s
         self.stat_path = stat_path
         self.estimate = 0.0
+        self.cpus = _allowed_cpus()
         self._last = self._sample()
 
     @staticmethod
@@ -141,16 +150,30 @@ class BusyCores:
         return self.estimate
 
     def _sample(self) -> tuple[float, float, float] | None:
-        """``(monotonic s, machine busy CPU s, this process's CPU s)``, or None where unreadable."""
+        """``(monotonic s, busy CPU s of the allowed CPUs, this process's CPU s)``, or None where unreadable."""
+        busy, counted = 0, 0
         try:
             with open(self.stat_path, "rb") as f:
-                ticks = [int(t) for t in f.readline().split()[1:9]]
+                # The "cpuN" lines follow the machine's "cpu" line and precede the (long) interrupt counts.
+                for line in f:
+                    name, *fields = line.split()
+                    if name == b"cpu":
+                        continue
+                    if not name.startswith(b"cpu"):
+                        break
+                    cpu = int(name[3:])
+                    if self.cpus is not None and cpu not in self.cpus:
+                        continue
+                    ticks = [int(t) for t in fields[:8]]
+                    if len(ticks) < 8:
+                        return None
+                    # user nice system idle iowait irq softirq steal: all but idle and iowait keep a core busy.
+                    busy += sum(ticks) - ticks[3] - ticks[4]
+                    counted += 1
         except (OSError, ValueError):
             return None
-        if len(ticks) < 8:
+        if not counted:
             return None
-        # user nice system idle iowait irq softirq steal: all but idle and iowait keep a core busy.
-        busy = sum(ticks) - ticks[3] - ticks[4]
         return self._clock(), busy / _CLOCK_TICKS, self._process_seconds()
 
 

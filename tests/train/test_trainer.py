@@ -101,17 +101,18 @@ def test_run_outputs(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfi
     assert float(rows[1]["lr"]) == pytest.approx(float(rows[0]["lr"]) * 0.3)
     best = torch.load(tmp_path / BEST, weights_only=True)
     assert best["best_metric"] == min(float(r["val_DE@3s"]) for r in rows)
-    assert result.best_metric == best["best_metric"]
+    assert result.best_metric == best["best_metric"] and result.best_metric_name == "DE@3s"
 
 
 def test_a_six_mode_run_keeps_its_best_minfde6(tmp_path: Path, tiny_stores: Stores, make_config: MakeConfig) -> None:
     assert selection_metric(1) == "DE@3s"
     assert selection_metric(6) == "minFDE@6"
     train_store, val_store = tiny_stores
-    train(make_config({"modes": 6}, epochs=3, lr=3e-3), tmp_path, train_store=train_store, val_store=val_store)
+    result = train(make_config({"modes": 6}, epochs=3, lr=3e-3), tmp_path, train_store=train_store,
+                   val_store=val_store)
     rows = _csv(tmp_path / METRICS_CSV)
     best = torch.load(tmp_path / BEST, weights_only=True)
-    assert best["best_metric_name"] == "minFDE@6"
+    assert best["best_metric_name"] == result.best_metric_name == "minFDE@6"
     assert best["best_metric"] == min(float(r["val_minFDE@6"]) for r in rows)
 
 

@@ -91,7 +91,10 @@ def run_model(
         busy = busy if busy is not None else BusyCores()
     try:
         for batch in batches:
-            threads = threads_for(batch.vectors.shape[0], max_threads, busy.update()) if busy else max_threads
+            threads = max_threads
+            # The policy is the CPU's: on a GPU torch's count stays, though a Predictor passes its BusyCores there too.
+            if on_cpu and busy is not None:
+                threads = threads_for(batch.vectors.shape[0], max_threads, busy.update())
             with precision_autocast(device, precision), torch_threads(threads):
                 pred = model(batch.to(device))
             yield batch, _prediction_to_cpu(pred)

@@ -79,6 +79,7 @@ class TrainResult:
     best_metric: float | None
     history: list[dict[str, float]] = field(default_factory=list)
     seconds: float = 0.0
+    best_metric_name: str = SELECTION_METRIC  # the val metric best.pt minimises (selection_metric)
 
 
 class _Logs:
@@ -415,7 +416,7 @@ def train(
                 logs.close()
         done = history[-1]["epoch"] if history else float(start_epoch)
         return TrainResult(out, evaluated, int(done), best if math.isfinite(best) else None, history,
-                           time.perf_counter() - started)
+                           time.perf_counter() - started, selection)
     finally:
         shutdown_distributed(ctx)
 
