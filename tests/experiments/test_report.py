@@ -137,3 +137,18 @@ def test_report_has_the_k6_table_when_its_results_exist(report_dir: Path, tmp_pa
     assert "| Constant Velocity | 2.370 | 5.370 | — | — | 5.370 | ours |" in section
     assert "| HiVT-64 (published) | 0.690 | 1.030 | 0.100 | — | — | full data |" in section
     assert "`vectornet train --config k6.yaml`" in section and "205,942 sequences" in section
+
+
+def test_ablation_runs_merged_in_are_listed_with_their_commands(report_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    results = tmp_path / "results"
+    shutil.copytree(report_dir / "results", results)
+    path = results / "synthetic-ablations.json"
+    ablations = json.loads(path.read_text())
+    ablations["additions"] = [{"command": "vectornet experiment ablations --seed 1 --merge", "hardware": "a CPU",
+                               "seconds": 90.0, "finished": "today", "cells": ["none_nc0_s3x64_g1x64 seed 1"]}]
+    path.write_text(json.dumps(ablations))
+    text = render_report(results, tmp_path / "doc.md", ["synthetic"], command="x")
+    assert ("  - added (none_nc0_s3x64_g1x64 seed 1): `vectornet experiment ablations --seed 1 --merge`; a CPU; "
+            "1.5 min, finished today") in text

@@ -457,6 +457,10 @@ def _provenance_lines(res: Mapping[str, Any]) -> list[str]:
             f"  - schedule: {p['schedule_text']}",
             f"  - hardware: {p['hardware']}; {p['seconds'] / 60:.1f} min, finished {p['finished']}",
         ]
+    # Cells merged in later (other cells, other seeds) share the data and the schedule checked at the merge.
+    for a in res.get("ablations", {}).get("additions", []):
+        lines.append(f"  - added ({', '.join(a['cells'])}): `{a['command']}`; {a['hardware']}; "
+                     f"{a['seconds'] / 60:.1f} min, finished {a['finished']}")
     return lines
 
 
