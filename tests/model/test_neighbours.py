@@ -181,4 +181,6 @@ def test_a_skip_model_forecasts_a_scene_the_same_in_any_batch() -> None:
     with torch.no_grad():
         alone = model(collate([_equidistant_scene("ties")])).trajectories
         batched = model(collate([_equidistant_scene("ties"), _wide_scene(300)])).trajectories
-    torch.testing.assert_close(batched[0], alone[0], rtol=0.0, atol=1e-6)
+    # A different choice among the tied polylines moves the forecast by centimetres or more; what remains is the
+    # float32 rounding of GEMMs of another size (a few ulps of ~9 m on some CPUs).
+    torch.testing.assert_close(batched[0], alone[0], rtol=0.0, atol=1e-5)
