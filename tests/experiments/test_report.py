@@ -73,6 +73,12 @@ def test_findings_follow_the_numbers() -> None:
                                                     for k, _ in cells]}, "baselines": {}}}
     text = findings(worse, flops, "argoverse1")
     assert "**not confirmed**" in text[0] and "**not measured**" in text[3]
+    # Two seeds each: map + agents beats map by less than either cell's seed range.
+    seeded = [{"key": f"{k}_s3x64_g1x64", "seed": seed, "metrics": m(1.0, v + d)}
+              for k, v in (("none_nc0", 6.0), ("map_nc0", 4.0), ("map+agents_nc0", 3.98)) for seed, d in ((0, 0.05),
+                                                                                                  (1, -0.05))]
+    text = findings({"argoverse1": {"ablations": {"cells": seeded}, "baselines": {}}}, flops, "argoverse1")
+    assert "**confirmed**" in text[0] and "**not distinguishable**" in text[1]
 
 
 def test_render_with_no_results(tmp_path: Path) -> None:

@@ -25,7 +25,7 @@ from typing import Any, Final
 import torch
 
 from vectornet.cpu import cpu_name
-from vectornet.experiments.ablations import TABLE2_CELLS, AblationCell, find_cell, run_ablations
+from vectornet.experiments.ablations import TABLE2_CELLS, AblationCell, cell_runs, find_cell, run_ablations
 from vectornet.experiments.baselines import METHODS, ConvNetCell, run_baselines
 from vectornet.experiments.datasets import dataset_spec, load_dataset
 from vectornet.experiments.flops import flops_table, is_linear
@@ -333,6 +333,24 @@ def _table2_metrics(results: Mapping[str, Any], context: str, nc: bool) -> Mappi
     return find_cell(results.get("ablations", {}), c)
 
 
+def _seed_range(results: Mapping[str, Any], context: str, nc: bool) -> float:
+    """The DE@3s range over the seeds of a Table 2 cell (0 with one seed)."""
+    c = next(c for c in TABLE2_CELLS if c.context == context and c.node_completion == nc)
+    values = [float(r["metrics"]["DE@3s"]) for r in cell_runs(results.get("ablations", {}), c)]
+    return max(values) - min(values) if values else 0.0
+
+
+def _within_spread(results: Mapping[str, Any], a: tuple[str, bool], b: tuple[str, bool]) -> bool:
+    """Whether two Table 2 cells' mean DE@3s differ by no more than either's seed range (0 without seeds)."""
+    spread = max(_seed_range(results, *a), _seed_range(results, *b))
+    gap = abs(_de3(_table2_metrics(results, *a)) - _de3(_table2_metrics(results, *b)))
+    return spread > 0 and gap <= spread
+
+
+def _spread_verdict(ok: bool, within: bool) -> str:
+    return "**not distinguishable** (the difference is inside the seed range)" if within else _verdict(ok)
+
+
 def findings(results: Mapping[str, Mapping[str, Any]], flops: Mapping[str, Any], dataset: str) -> list[str]:
     """The paper's qualitative claims checked against our numbers for one dataset (generated sentences)."""
     res = results.get(dataset, {})
@@ -352,8 +370,9 @@ def findings(results: Mapping[str, Mapping[str, Any]], flops: Mapping[str, Any],
         gains = [(_gain(_de3(a), _de3(b)), nc) for a, b, nc in pairs]
         text = "; ".join(f"{nc} node completion {_de3(a):.2f} -> {_de3(b):.2f} m ({g:+.1%})"
                          for (a, b, nc), (g, _) in zip(pairs, gains, strict=True))
-        out.append(f"{label}: other agents help a little more: {_verdict(all(g > 0 for g, _ in gains))}; "
-                   f"DE@3s map -> map + agents, {text}.")
+        within = any(_within_spread(res, ("map", nc == "with"), ("map+agents", nc == "with")) for _, _, nc in pairs)
+        out.append(f"{label}: other agents help a little more: "
+                   f"{_spread_verdict(all(g > 0 for g, _ in gains), within)}; DE@3s map -> map + agents, {text}.")
     else:
         out.append(f"{label}: other agents help a little more: {_verdict(None)}.")
     nc_pairs = [(ctx, a, b) for ctx, a, b in (("map", map_no, map_yes), ("map + agents", all_no, all_yes)) if a and b]
@@ -364,8 +383,10 @@ def findings(results: Mapping[str, Mapping[str, Any]], flops: Mapping[str, Any],
             g3 = _gain(a["DE@3s"], b["DE@3s"])
             oks.append(g3 > 0 and g3 > g1)
             parts.append(f"{ctx}: DE@1s {g1:+.1%}, DE@3s {g3:+.1%}")
-        out.append(f"{label}: node completion helps, most at long horizons: {_verdict(all(oks))}; gains from node "
-                   f"completion: {'; '.join(parts)}.")
+        within = any(_within_spread(res, (ctx.replace(" + ", "+"), False), (ctx.replace(" + ", "+"), True))
+                     for ctx, _, _ in nc_pairs)
+        out.append(f"{label}: node completion helps, most at long horizons: {_spread_verdict(all(oks), within)}; "
+                   f"gains from node completion: {'; '.join(parts)}.")
     else:
         out.append(f"{label}: node completion helps at long horizons: {_verdict(None)}.")
     best = best_convnet(results, dataset)
