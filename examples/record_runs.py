@@ -22,8 +22,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
-import platform
 import statistics
 import sys
 from collections.abc import Sequence
@@ -32,9 +30,8 @@ from typing import Any, Final
 
 import torch
 
-from vectornet.cpu import cpu_name
 from vectornet.data.cache import SampleStore
-from vectornet.experiments.report import read_json, write_json
+from vectornet.experiments.report import hardware, read_json, write_json
 from vectornet.train.checkpoint import load_model
 from vectornet.train.config import load_config
 from vectornet.train.evaluate import evaluate_constant_velocity, evaluate_model, headline_metrics
@@ -80,12 +77,8 @@ def record_run(run_dir: Path, checkpoint: str = "best") -> dict[str, Any]:
         "train_data": [_manifest(c) for c in _as_list(config.data.train)],
         "val_data": _manifest(val),
         "curve": curve,
-        "hardware": _hardware(),
+        "hardware": hardware(),
     }
-
-
-def _hardware() -> str:
-    return f"{platform.machine()} {cpu_name()}, {os.cpu_count()} cores; torch {torch.__version__}"
 
 
 def _group(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -143,8 +136,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "provenance": {
             "commands": list(dict.fromkeys([*old.get("commands", []), *args.command])),
             "recorded_by": old.get("recorded_by", recorded_by),
-            "hardware": old.get("hardware", _hardware()),
-            **({"additions": [*old.get("additions", []), {"recorded_by": recorded_by, "hardware": _hardware(),
+            "hardware": old.get("hardware", hardware()),
+            **({"additions": [*old.get("additions", []), {"recorded_by": recorded_by, "hardware": hardware(),
                                                           "groups": {k: [r["seed"] for r in v]
                                                                      for k, v in recorded.items()}}]}
                if existing else {}),

@@ -21,6 +21,7 @@ import contextlib
 import ctypes
 import ctypes.util
 import os
+import platform
 import sys
 import time
 from collections.abc import Iterator
@@ -55,8 +56,6 @@ def cpu_name() -> str:
         for line in f:
             if line.startswith("model name"):
                 return line.split(":", 1)[1].strip()
-    import platform
-
     return platform.processor() or platform.machine() or "unknown CPU"
 
 

@@ -125,14 +125,18 @@ def run_ablations(train: Any, val: Any, schedule: Schedule, run_root: Path, *, h
     return {"cells": out, "schedule": schedule.to_dict(), "val_samples": len(val)}
 
 
-def cell_runs(results: Mapping[str, Any], cell: AblationCell) -> list[dict[str, Any]]:
-    """The results of ``cell`` in :func:`run_ablations` output, one per seed, by seed.
+def seeded_cells(results: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Every cell result of :func:`run_ablations` output, each with its ``seed``.
 
     A cell written before seeds were recorded has the file's schedule seed.
     """
     default_seed = int(results.get("schedule", {}).get("seed", 0))
-    runs = [{**r, "seed": int(r.get("seed", default_seed))} for r in results.get("cells", []) if r["key"] == cell.key]
-    return sorted(runs, key=lambda r: r["seed"])
+    return [{**r, "seed": int(r.get("seed", default_seed))} for r in results.get("cells", [])]
+
+
+def cell_runs(results: Mapping[str, Any], cell: AblationCell) -> list[dict[str, Any]]:
+    """The results of ``cell`` in :func:`run_ablations` output, one per seed, by seed."""
+    return sorted((r for r in seeded_cells(results) if r["key"] == cell.key), key=lambda r: r["seed"])
 
 
 def find_cell(results: Mapping[str, Any], cell: AblationCell) -> dict[str, float] | None:

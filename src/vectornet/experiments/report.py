@@ -25,7 +25,14 @@ from typing import Any, Final
 import torch
 
 from vectornet.cpu import cpu_name
-from vectornet.experiments.ablations import TABLE2_CELLS, AblationCell, cell_runs, find_cell, run_ablations
+from vectornet.experiments.ablations import (
+    TABLE2_CELLS,
+    AblationCell,
+    cell_runs,
+    find_cell,
+    run_ablations,
+    seeded_cells,
+)
 from vectornet.experiments.baselines import METHODS, ConvNetCell, run_baselines
 from vectornet.experiments.datasets import dataset_spec, load_dataset
 from vectornet.experiments.flops import flops_table, is_linear
@@ -233,11 +240,9 @@ def merge_ablations(existing: Mapping[str, Any], new: Mapping[str, Any], path: P
         ValueError: the runs are not comparable (see :func:`check_mergeable`).
     """
     check_mergeable(existing, new["provenance"], path, _ABLATION_MERGE_FREE)
-    default_seed = int(existing["schedule"].get("seed", 0))
     done = {(r["key"], int(r["seed"])) for r in new["cells"]}
-    kept = [{**r, "seed": int(r.get("seed", default_seed))} for r in existing["cells"]]
     return {
-        "cells": [r for r in kept if (r["key"], r["seed"]) not in done] + list(new["cells"]),
+        "cells": [r for r in seeded_cells(existing) if (r["key"], r["seed"]) not in done] + list(new["cells"]),
         "schedule": existing["schedule"],
         "val_samples": existing["val_samples"],
         "provenance": existing["provenance"],
@@ -328,15 +333,17 @@ def _verdict(ok: bool | None) -> str:
     return "**not measured**" if ok is None else ("**confirmed**" if ok else "**not confirmed**")
 
 
+def _table2_cell(context: str, nc: bool) -> AblationCell:
+    return next(c for c in TABLE2_CELLS if c.context == context and c.node_completion == nc)
+
+
 def _table2_metrics(results: Mapping[str, Any], context: str, nc: bool) -> Mapping[str, float] | None:
-    c = next(c for c in TABLE2_CELLS if c.context == context and c.node_completion == nc)
-    return find_cell(results.get("ablations", {}), c)
+    return find_cell(results.get("ablations", {}), _table2_cell(context, nc))
 
 
 def _seed_range(results: Mapping[str, Any], context: str, nc: bool) -> float:
     """The DE@3s range over the seeds of a Table 2 cell (0 with one seed)."""
-    c = next(c for c in TABLE2_CELLS if c.context == context and c.node_completion == nc)
-    values = [float(r["metrics"]["DE@3s"]) for r in cell_runs(results.get("ablations", {}), c)]
+    values = [float(r["metrics"]["DE@3s"]) for r in cell_runs(results.get("ablations", {}), _table2_cell(context, nc))]
     return max(values) - min(values) if values else 0.0
 
 
@@ -375,16 +382,15 @@ def findings(results: Mapping[str, Mapping[str, Any]], flops: Mapping[str, Any],
                    f"{_spread_verdict(all(g > 0 for g, _ in gains), within)}; DE@3s map -> map + agents, {text}.")
     else:
         out.append(f"{label}: other agents help a little more: {_verdict(None)}.")
-    nc_pairs = [(ctx, a, b) for ctx, a, b in (("map", map_no, map_yes), ("map + agents", all_no, all_yes)) if a and b]
+    nc_pairs = [(ctx, a, b) for ctx, a, b in (("map", map_no, map_yes), ("map+agents", all_no, all_yes)) if a and b]
     if nc_pairs:
         parts, oks = [], []
         for ctx, a, b in nc_pairs:
             g1 = _gain(a["DE@1s"], b["DE@1s"])
             g3 = _gain(a["DE@3s"], b["DE@3s"])
             oks.append(g3 > 0 and g3 > g1)
-            parts.append(f"{ctx}: DE@1s {g1:+.1%}, DE@3s {g3:+.1%}")
-        within = any(_within_spread(res, (ctx.replace(" + ", "+"), False), (ctx.replace(" + ", "+"), True))
-                     for ctx, _, _ in nc_pairs)
+            parts.append(f"{ctx.replace('+', ' + ')}: DE@1s {g1:+.1%}, DE@3s {g3:+.1%}")
+        within = any(_within_spread(res, (ctx, False), (ctx, True)) for ctx, _, _ in nc_pairs)
         out.append(f"{label}: node completion helps, most at long horizons: {_spread_verdict(all(oks), within)}; "
                    f"gains from node completion: {'; '.join(parts)}.")
     else:
