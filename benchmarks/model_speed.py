@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import platform
 import resource
@@ -66,13 +67,15 @@ def median_seconds(step: Callable[[], object], repeats: int, inner: int, warmup:
     return statistics.median(times)
 
 
-def train_step(model: Any, batch: Batch, generator: torch.Generator) -> Callable[[], object]:
-    """One training step as ``vectornet train`` takes it (Adam, node completion on)."""
+def train_step(model: Any, batch: Batch, generator: torch.Generator, bf16: bool = False) -> Callable[[], object]:
+    """One training step as ``vectornet train`` takes it (Adam, node completion on; ``train.precision=bf16``: the
+    forward and loss under bfloat16 autocast, backward outside it)."""
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
 
     def step() -> object:
-        pred = model(batch, model.sample_node_mask(batch, generator))
-        loss = vectornet_loss(pred, batch).total
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            pred = model(batch, model.sample_node_mask(batch, generator))
+            loss = vectornet_loss(pred, batch).total
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -124,6 +127,8 @@ def measure(args: argparse.Namespace, threads: int, batch: Batch, single: Batch)
     generator = torch.Generator().manual_seed(0)
     model.train()
     train_s = median_seconds(train_step(model, batch, generator), args.repeats, args.inner, args.warmup)
+    train_bf16_s = median_seconds(train_step(model, batch, generator, bf16=True), args.repeats, args.inner,
+                                  args.warmup)
     model.eval()
     infer_s = median_seconds(inference_step(model, batch), args.repeats, args.inner * 4, args.warmup)
     latency_s = median_seconds(inference_step(model, single), args.repeats, args.inner * 20, args.warmup * 10)
@@ -136,6 +141,7 @@ def measure(args: argparse.Namespace, threads: int, batch: Batch, single: Batch)
     infer_gflops = flops * batch.num_scenes / infer_s / 1e9
     return {
         "train_targets_per_s": batch.num_scenes / train_s,
+        "train_bf16_targets_per_s": batch.num_scenes / train_bf16_s,
         "inference_targets_per_s": batch.num_scenes / infer_s,
         "batch1_latency_ms": latency_s * 1e3,
         "inference_bf16_targets_per_s": batch.num_scenes / infer_bf16_s,
@@ -215,6 +221,9 @@ def compiled(args: argparse.Namespace, batch: Batch, single: Batch) -> dict[str,
                 inference_step(fast, batch), args.repeats, args.inner * 4, args.warmup)
             out[f"batch1_latency_ms_{threads}_threads"] = 1e3 * median_seconds(
                 inference_step(fast, single), args.repeats, args.inner * 20, args.warmup * 10)
+            # Under autocast the graph is compiled once more, in bfloat16 (not timed: warmup).
+            out[f"inference_bf16_targets_per_s_{threads}_threads"] = batch.num_scenes / median_seconds(
+                inference_step(fast, batch, bf16=True), args.repeats, args.inner * 4, args.warmup)
     return out
 
 
@@ -254,11 +263,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         throughputs.update({f"compiled_{t}_threads": fast[f"inference_targets_per_s_{t}_threads"]
                             for t in args.threads})
     best_inference = max(throughputs, key=throughputs.__getitem__)
+    bf16 = {f"eager_{t}_threads": r["inference_bf16_targets_per_s"] for t, r in by_threads.items()}
+    if fast:
+        bf16.update({f"compiled_{t}_threads": fast[f"inference_bf16_targets_per_s_{t}_threads"]
+                     for t in args.threads})
+    best_bf16 = max(bf16, key=bf16.__getitem__)
     model = VectorNet(MODEL).eval()
     return {
         "train_targets_per_s": max(r["train_targets_per_s"] for r in by_threads.values()),
         "inference_targets_per_s": throughputs[best_inference],
         "inference_runtime": best_inference,
+        "train_bf16_targets_per_s": max(r["train_bf16_targets_per_s"] for r in by_threads.values()),
+        "inference_bf16_targets_per_s": bf16[best_bf16],
+        "inference_bf16_runtime": best_bf16,
         "batch1_latency_ms": latencies[fastest],
         "batch1_latency_runtime": fastest,
         "by_threads": by_threads,
@@ -289,6 +306,8 @@ def markdown(result: dict[str, Any]) -> str:
         ("training (targets/s)", "train_targets_per_s", "{:.0f}"),
         ("inference (targets/s)", "inference_targets_per_s", "{:.0f}"),
         ("batch-1 latency (ms)", "batch1_latency_ms", "{:.3f}"),
+        ("training, bf16 autocast (targets/s)", "train_bf16_targets_per_s", "{:.0f}"),
+        ("inference, bf16 autocast (targets/s)", "inference_bf16_targets_per_s", "{:.0f}"),
     ]
     setup = result["setup"]
     lines = ["# Model speed (paper average scene, batch 64)", ""]
@@ -305,19 +324,27 @@ def markdown(result: dict[str, Any]) -> str:
         "", "| figure | ours | reference | goal (5x) | vs reference | goal met |", "|---|---|---|---|---|---|",
     ]
     for label, key, fmt in rows:
-        ours, ref, goal = result[key], REFERENCE[key], GOAL[key]
+        if key not in result:  # a record from before the bf16 figures
+            continue
+        # The reference and the goal are fp32 figures; bf16 rows are held to the same ones.
+        ref_key = key.replace("_bf16", "")
+        ours, ref, goal = result[key], REFERENCE[ref_key], GOAL[ref_key]
         lower = key == "batch1_latency_ms"
         speedup = ref / ours if lower else ours / ref
         met = ours <= goal if lower else ours >= goal
         lines.append(f"| {label} | {fmt.format(ours)} | {ref:g} | {goal:g} | {speedup:.1f}x | "
                      f"{'yes' if met else 'no'} |")
     lines += ["", f"Fastest batch-1 runtime: {result['batch1_latency_runtime']}; fastest batch-64 inference: "
-              f"{result.get('inference_runtime', 'eager')}.", "",
-              "| threads | train targets/s | inference targets/s | batch-1 ms | inference % of matmul peak "
-              "| bf16 inference targets/s | bf16 batch-1 ms |", "|---|---|---|---|---|---|---|"]
+              f"{result.get('inference_runtime', 'eager')} (bf16: {result.get('inference_bf16_runtime', 'eager')}). "
+              "bf16 (`train.precision=bf16`, `--precision bf16`) is faster only on a CPU with native bfloat16 "
+              "(AVX-512 bf16 or AMX); docs/experiments.md gives its accuracy.", "",
+              "| threads | train targets/s | bf16 train targets/s | inference targets/s | batch-1 ms "
+              "| inference % of matmul peak | bf16 inference targets/s | bf16 batch-1 ms |",
+              "|---|---|---|---|---|---|---|---|"]
     for threads, r in result["by_threads"].items():
         lines.append(
-            f"| {threads} | {r['train_targets_per_s']:.0f} | {r['inference_targets_per_s']:.0f} | "
+            f"| {threads} | {r['train_targets_per_s']:.0f} | {r.get('train_bf16_targets_per_s', math.nan):.0f} | "
+            f"{r['inference_targets_per_s']:.0f} | "
             f"{r['batch1_latency_ms']:.3f} | {100 * r['inference_fraction_of_matmul_peak']:.1f}% "
             f"(of {r['machine_matmul_gflops_per_s']:.1f} GFLOP/s) | {r['inference_bf16_targets_per_s']:.0f} | "
             f"{r['batch1_latency_bf16_ms']:.3f} |"
@@ -349,7 +376,8 @@ def markdown(result: dict[str, Any]) -> str:
         lines.append(f"Compiled runtime (`--runtime compiled`: torch.compile, dynamic shapes, options "
                      f"{setup.get('compile_options', {})}), compiled in {c['compile_s']:.0f} s: " + ", ".join(
             f"{t} thread(s) batch-1 {c[f'batch1_latency_ms_{t}_threads']:.3f} ms / inference "
-            f"{c[f'inference_targets_per_s_{t}_threads']:.0f} targets/s" for t in setup["threads"]) + ".")
+            f"{c[f'inference_targets_per_s_{t}_threads']:.0f} targets/s (bf16 "
+            f"{c.get(f'inference_bf16_targets_per_s_{t}_threads', math.nan):.0f})" for t in setup["threads"]) + ".")
     lines += [
         "",
         f"- FLOPs per target (matmuls, 2 per multiply-add): {result['flops_per_target'] / 1e6:.1f} M "

@@ -45,6 +45,13 @@ def test_the_compiled_runtime_forecasts_like_the_eager_model_at_every_batch_size
         assert (a.scenario_id, a.track_id) == (b.scenario_id, b.track_id)
         np.testing.assert_allclose(a.trajectories, b.trajectories, atol=1e-4)
         np.testing.assert_allclose(a.probabilities, b.probabilities, atol=1e-5)
+    # Under bfloat16 autocast the compiled graph runs in bfloat16 too (a graph of its own): it moves off float32 by
+    # bfloat16 rounding, as eager bfloat16 does. The two round in other places, so they differ from each other
+    # about as much as from float32.
+    for runtime in ("torch", "compiled"):
+        bf16 = Predictor.from_checkpoint(path, batch_size=4, runtime=runtime, precision="bf16").predict(store)
+        moved = max(float(np.abs(a.trajectories - b.trajectories).max()) for a, b in zip(bf16, eager, strict=True))
+        assert 1e-4 < moved < 0.2, runtime
 
 
 def test_a_compiled_model_is_inference_only(tmp_path: Path) -> None:

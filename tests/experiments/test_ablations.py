@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from vectornet.errors import CheckpointError
 from vectornet.experiments.ablations import (
     TABLE2_CELLS,
     TABLE3_CELLS,
@@ -17,9 +18,11 @@ from vectornet.experiments.ablations import (
     cells_by_key,
     find_cell,
     run_ablations,
+    train_cell,
 )
 from vectornet.experiments.paper import TABLE2, TABLE3
 from vectornet.experiments.schedule import Schedule, training_subset
+from vectornet.train.checkpoint import load_checkpoint, save_checkpoint
 
 
 def test_table2_cells_match_the_paper() -> None:
@@ -62,6 +65,41 @@ def test_run_ablations_trains_each_cell_on_the_same_samples(tiny_store: Any, tmp
         assert (tmp_path / cell.key / "seed0" / "metrics.csv").is_file()
     assert {r["seed"] for r in out["cells"]} == {0}
     assert find_cell(out, AblationCell()) is None
+
+
+_SMALL: Any = AblationCell("map", True, subgraph_layers=1, hidden=16, global_width=16)
+
+
+def test_a_resumed_cell_ends_where_an_uninterrupted_one_does(tiny_store: Any, tmp_path: Path) -> None:
+    val = tiny_store.subset(np.arange(6))
+    full = Schedule(epochs=3, batch_size=16, max_train_samples=12, device="cpu")
+    whole = train_cell(_SMALL, tiny_store, val, full, tmp_path / "whole")
+    # A 3-epoch run stopped after epoch 2: the 2-epoch run's checkpoint, relabelled with the 3-epoch schedule.
+    part = tmp_path / "part"
+    train_cell(_SMALL, tiny_store, val, Schedule(epochs=2, batch_size=16, max_train_samples=12, device="cpu"), part)
+    state = load_checkpoint(part / "last.pt")
+    state["run_config"]["train"]["epochs"] = 3
+    save_checkpoint(part / "last.pt", state)
+    resumed = train_cell(_SMALL, tiny_store, val, full, part, resume=True)
+    assert [row["epoch"] for row in resumed["history"]] == [1.0, 2.0, 3.0]
+    assert resumed["metrics"] == pytest.approx(whole["metrics"], rel=1e-6)
+    assert resumed["seconds"] > 0
+
+
+def test_a_cell_resumes_only_under_its_own_schedule(tiny_store: Any, tmp_path: Path) -> None:
+    val = tiny_store.subset(np.arange(6))
+    train_cell(_SMALL, tiny_store, val, Schedule(epochs=1, batch_size=16, max_train_samples=12, device="cpu"),
+               tmp_path)
+    other = Schedule(epochs=2, batch_size=16, lr=3e-3, max_train_samples=12, device="cpu")
+    with pytest.raises(CheckpointError, match=r"last\.pt.*train\.epochs 1 \(now 2\).*train\.lr"):
+        train_cell(_SMALL, tiny_store, val, other, tmp_path, resume=True)
+
+
+def test_resume_without_a_checkpoint_trains_from_the_start(tiny_store: Any, tmp_path: Path) -> None:
+    val = tiny_store.subset(np.arange(6))
+    out = train_cell(_SMALL, tiny_store, val, Schedule(epochs=1, batch_size=16, max_train_samples=12, device="cpu"),
+                     tmp_path / "new", resume=True)
+    assert [row["epoch"] for row in out["history"]] == [1.0]
 
 
 def test_cells_are_named_by_key_in_grid_order() -> None:

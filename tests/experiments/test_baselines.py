@@ -8,7 +8,13 @@ from typing import Any
 
 import pytest
 
-from vectornet.experiments.baselines import PAPER_GRID, ConvNetCell, convnet_grid, run_baselines
+from vectornet.experiments.baselines import (
+    PAPER_GRID,
+    SUBSET_VECTORNET,
+    ConvNetCell,
+    convnet_grid,
+    run_baselines,
+)
 from vectornet.experiments.cli import main
 from vectornet.experiments.report import (
     check_mergeable,
@@ -43,6 +49,12 @@ def test_a_subset_of_methods_runs_only_those(tiny_store: Any, tmp_path: Path) ->
     assert out["convnet"] == [] and set(out["histories"]) == {"LSTM ED"}
     assert [r["epoch"] for r in out["histories"]["LSTM ED"]] == [1.0]
     assert "val_DE@3s" in out["histories"]["LSTM ED"][0] and "seconds" not in out["histories"]["LSTM ED"][0]
+    out = run_baselines(tiny_store, tiny_store.subset(list(range(4))),
+                        Schedule(epochs=1, batch_size=8, max_train_samples=8, convnet_max_train_samples=5,
+                                 device="cpu"), tmp_path, dataset="synthetic", methods=("vectornet",))
+    # The VectorNet trains on the ConvNet's subset, not on the ablations' larger one.
+    assert set(out["methods"]) == {SUBSET_VECTORNET} and out["train_samples"] == {SUBSET_VECTORNET: 5}
+    assert (tmp_path / "vectornet" / "metrics.csv").is_file()
     with pytest.raises(ValueError, match="unknown baseline method"):
         run_baselines(tiny_store, tiny_store, schedule, tmp_path, dataset="synthetic", methods=("kalman",))
 
@@ -139,6 +151,11 @@ def test_ablation_cells_and_seeds_from_the_command_line(tmp_path: Path) -> None:
     assert [(r["key"], r["seed"]) for r in saved["cells"]] == [(cell, 0), (cell, 1), ("map_nc0_s3x64_g1x64", 1)]
     assert (tmp_path / "work" / "runs" / "synthetic" / "ablations" / cell / "seed1" / "metrics.csv").is_file()
     assert main(["ablations", *TINY, *where, "--cells", "map_nc3"]) == 2
+    # --resume on a finished cell trains nothing more and reports the same numbers.
+    assert main(["ablations", *TINY, *where, "--cells", cell, "--seed", "1", "--merge", "--resume"]) == 0
+    again = json.loads((tmp_path / "res" / "synthetic-ablations.json").read_text())
+    assert [r["metrics"] for r in again["cells"] if r["key"] == cell and r["seed"] == 1] == [
+        r["metrics"] for r in saved["cells"] if r["key"] == cell and r["seed"] == 1]
 
 
 def test_curves_come_from_the_results_file_when_the_run_folders_are_gone(tmp_path: Path) -> None:

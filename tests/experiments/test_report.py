@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from vectornet.experiments.baselines import SUBSET_VECTORNET
 from vectornet.experiments.cli import main
 from vectornet.experiments.report import findings, render_report
 
@@ -63,12 +64,24 @@ def test_findings_follow_the_numbers() -> None:
 
     cells = [("none_nc0", m(2.0, 6.0)), ("map_nc0", m(1.0, 4.0)), ("map+agents_nc0", m(1.0, 3.9)),
              ("map_nc1", m(1.0, 3.8)), ("map+agents_nc1", m(1.0, 3.7))]
-    results = {"argoverse1": {"ablations": {"cells": [{"key": f"{k}_s3x64_g1x64", "metrics": v} for k, v in cells]},
+    results = {"argoverse1": {"ablations": {"cells": [{"key": f"{k}_s3x64_g1x64", "metrics": v, "train_samples": 90}
+                                                      for k, v in cells]},
                               "baselines": {"convnet": [{"name": "R18-k3-c1-r100", "metrics": m(1.5, 5.0),
-                                                         "gflops": 0.6}]}}}
+                                                         "gflops": 0.6}],
+                                            "train_samples": {"R18-k3-c1-r100": 90}}}}
     flops = {"vectornet": {"gflops_per_target": 0.02}}
     text = findings(results, flops, "argoverse1")
     assert len(text) == 4 and all("**confirmed**" in t for t in text)
+    assert "3.70 m (VectorNet w node compl. (90 samples))" in text[3]
+    # A ConvNet trained on a subset is compared with the VectorNet trained on that subset, and with no other.
+    base = results["argoverse1"]["baselines"]
+    base["train_samples"] = {"R18-k3-c1-r100": 30}
+    text = findings(results, flops, "argoverse1")
+    assert "**not measured**" in text[3] and "--methods vectornet" in text[3]
+    base["methods"] = {SUBSET_VECTORNET: m(1.6, 5.2)}
+    base["train_samples"][SUBSET_VECTORNET] = 30
+    text = findings(results, flops, "argoverse1")
+    assert "**not confirmed**" in text[3] and "5.20 m (VectorNet w node compl., on the ConvNet's 30 samples)" in text[3]
     worse = {"argoverse1": {"ablations": {"cells": [{"key": f"{k}_s3x64_g1x64", "metrics": m(1.0, 4.0)}
                                                     for k, _ in cells]}, "baselines": {}}}
     text = findings(worse, flops, "argoverse1")

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from vectornet.experiments.ablations import TABLE2_CELLS, TABLE3_CELLS
+from vectornet.experiments.baselines import SUBSET_VECTORNET
 from vectornet.experiments.paper import TABLE1, TABLE2, TABLE3
 from vectornet.experiments.tables import cell, table1, table2, table3, table4, table5
 
@@ -90,3 +91,11 @@ def test_table4_and_table5() -> None:
     assert rows5[1][1] == "7.00 / 7.89" and rows5[3][1] == "8.00 / 7.88" and rows5[4][1] == "5.00 / 4.95"
     assert "R18-k3-c1-r100" in rows5[5][0] and rows5[5][1] == "4.50 / 4.49"
     assert rows5[-1][1] == "7.00 / 3.67" and rows5[-2][1] == "5.00 / 3.84"
+
+
+def test_table5_shows_the_vectornet_trained_on_the_convnets_subset() -> None:
+    base = {**RESULTS["argoverse1"]["baselines"], "train_samples": {"R18-k3-c1-r100": 600, SUBSET_VECTORNET: 600}}
+    base["methods"] = {**base["methods"], SUBSET_VECTORNET: _metrics(4.2)}
+    rows = _rows(table5({"argoverse1": {**RESULTS["argoverse1"], "baselines": base}}, "argoverse1"))
+    assert "R18-k3-c1-r100, 600 samples" in rows[5][0]
+    assert rows[-1] == ["VectorNet w node compl., on the ConvNet's 600 samples", "4.20 / 3.67", "1.50 / 1.66"]

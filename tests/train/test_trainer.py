@@ -41,11 +41,15 @@ def test_resume_equals_uninterrupted(
 ) -> None:
     train_store, val_store = tiny_stores
     kw = {"ema_decay": ema_decay, "mirror_prob": 0.5}
-    train(make_config(epochs=2, **kw), tmp_path / "straight", train_store=train_store, val_store=val_store)
+    whole = train(make_config(epochs=2, **kw), tmp_path / "straight", train_store=train_store, val_store=val_store)
     train(make_config(epochs=1, **kw), tmp_path / "resumed", train_store=train_store, val_store=val_store)
     first = torch.load(tmp_path / "resumed" / LAST, weights_only=True)
     assert first["epoch"] == 1
-    train(make_config(epochs=2, **kw), tmp_path / "resumed", train_store=train_store, val_store=val_store, resume=True)
+    rest = train(make_config(epochs=2, **kw), tmp_path / "resumed", train_store=train_store, val_store=val_store,
+                 resume=True)
+    # The returned history is the whole run's, its first epoch read back from metrics.csv.
+    assert [{k: v for k, v in row.items() if k != "seconds"} for row in rest.history] == [
+        {k: v for k, v in row.items() if k != "seconds"} for row in whole.history]
     straight = torch.load(tmp_path / "straight" / LAST, weights_only=True)
     resumed = torch.load(tmp_path / "resumed" / LAST, weights_only=True)
     _assert_same(straight["model"], resumed["model"])

@@ -84,11 +84,26 @@ def context_store(store: Any, context: Context) -> FilteredStore:
     return FilteredStore(store, keep_categories(context))
 
 
-def train_cell(cell: AblationCell, train: Any, val: Any, schedule: Schedule, run_dir: Path, *, hz: float = 10.0
-               ) -> dict[str, Any]:
-    """Train one cell with :func:`vectornet.train.trainer.train`; returns its final-epoch validation metrics."""
+def train_cell(cell: AblationCell, train: Any, val: Any, schedule: Schedule, run_dir: Path, *, hz: float = 10.0,
+               resume: bool = False) -> dict[str, Any]:
+    """Train one cell with :func:`vectornet.train.trainer.train`; returns its final-epoch validation metrics.
+
+    Args:
+        cell: the configuration to train.
+        train: training samples (the schedule's subset of them is used).
+        val: validation samples.
+        schedule: epochs, batch size, learning rate, seed and subset size.
+        run_dir: the run folder (checkpoints and ``metrics.csv``).
+        hz: the data's sampling rate.
+        resume: continue from ``run_dir/last.pt`` when there is one (a cell stopped before its last epoch), after
+            checking that it was trained under the same schedule; without one the cell trains from the start.
+
+    Raises:
+        vectornet.errors.CheckpointError: when resuming from a checkpoint of another schedule, model or training set.
+    """
     from vectornet.model.params import count_parameters
     from vectornet.train.config import DataConfig, RunConfig, TrainConfig
+    from vectornet.train.trainer import LAST
     from vectornet.train.trainer import train as train_vectornet
 
     data = training_subset(train, schedule.max_train_samples, schedule.seed)
@@ -100,25 +115,54 @@ def train_cell(cell: AblationCell, train: Any, val: Any, schedule: Schedule, run
                           lr_decay_every=schedule.lr_decay_every, seed=schedule.seed,
                           device=schedule.device, tensorboard=False, progress=False),  # type: ignore[arg-type]
     )
+    resume = resume and (run_dir / LAST).is_file()
+    if resume:
+        check_resumable(run_dir / LAST, config)
     result = train_vectornet(config, run_dir, train_store=context_store(data, cell.context),
-                             val_store=context_store(val, cell.context))
+                             val_store=context_store(val, cell.context), resume=resume)
     last = result.history[-1]
     metrics = {k[len("val_"):]: float(v) for k, v in last.items() if k.startswith("val_")}
+    # The epochs' own times, so that a resumed cell reports its whole training and not only the last part.
+    seconds = sum(row.get("seconds", 0.0) for row in result.history)
     return {"cell": asdict(cell), "key": cell.key, "seed": schedule.seed, "metrics": metrics, "run_dir": str(run_dir),
-            "params": count_parameters(result.model), "train_samples": len(data), "seconds": result.seconds,
+            "params": count_parameters(result.model), "train_samples": len(data), "seconds": seconds,
             "history": curve(result.history)}
 
 
+# Where a cell runs does not change what it learns; how long and how fast it learns does.
+_RESUME_FREE: Final = frozenset({"device", "progress", "num_threads", "tensorboard", "prefetch"})
+
+
+def check_resumable(path: Path, config: Any) -> None:
+    """Raise :class:`~vectornet.errors.CheckpointError` unless ``path`` was trained with ``config.train``.
+
+    ``train --resume`` may extend a run on purpose; a table cell may not change its schedule half-way.
+    """
+    from vectornet.errors import CheckpointError
+    from vectornet.train.checkpoint import load_checkpoint
+
+    saved = load_checkpoint(path).get("run_config", {}).get("train", {})
+    wanted = config.to_dict()["train"]
+    diff = sorted(k for k in wanted.keys() - _RESUME_FREE if saved.get(k) != wanted[k])
+    if diff:
+        raise CheckpointError(f"{path}: cannot resume this cell, it was trained with other settings: "
+                              + ", ".join(f"train.{k} {saved.get(k)!r} (now {wanted[k]!r})" for k in diff)
+                              + "; remove the folder to train it again")
+
+
 def run_ablations(train: Any, val: Any, schedule: Schedule, run_root: Path, *, hz: float = 10.0,
-                  cells: list[AblationCell] | None = None) -> dict[str, Any]:
+                  cells: list[AblationCell] | None = None, resume: bool = False) -> dict[str, Any]:
     """Train every cell of :func:`ablation_grid` (or ``cells``) under ``run_root/<cell key>/seed<seed>``.
+
+    ``resume`` continues each cell from its ``last.pt`` (:func:`train_cell`).
 
     Returns:
         ``{"cells": [per-cell results], "schedule": ..., "val_samples": n}``.
     """
     out = []
     for cell in cells if cells is not None else ablation_grid():
-        result = train_cell(cell, train, val, schedule, run_root / cell.key / f"seed{schedule.seed}", hz=hz)
+        result = train_cell(cell, train, val, schedule, run_root / cell.key / f"seed{schedule.seed}", hz=hz,
+                            resume=resume)
         logger.info("ablation %s: DE@3s %.3f (%.0f s)", cell.key, result["metrics"].get("DE@3s", float("nan")),
                     result["seconds"])
         out.append(result)

@@ -3,7 +3,9 @@
 Constant velocity (last step and mean over the last second), nearest neighbour (K=1 and K=6), the LSTM
 encoder-decoder and the rasterized ResNet-18 ConvNet, all evaluated by
 :class:`~vectornet.metrics.MetricAccumulator` on the validation store; the trained ones follow the shared
-:class:`~vectornet.experiments.schedule.Schedule`.
+:class:`~vectornet.experiments.schedule.Schedule`. When the ConvNet trains on a smaller subset than the
+ablations (its cost on a CPU), ``vectornet`` trains the paper's full VectorNet on that same subset, so that
+Table 5 compares the two on the same data.
 """
 
 from __future__ import annotations
@@ -11,13 +13,14 @@ from __future__ import annotations
 import itertools
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
 import torch
 
+from vectornet.experiments.ablations import AblationCell, train_cell
 from vectornet.experiments.context import FilteredStore
 from vectornet.experiments.flops import convnet_cost
 from vectornet.experiments.paper import TABLE1, convnet_name
@@ -26,7 +29,11 @@ from vectornet.experiments.schedule import Schedule, curve, evaluate_predictions
 logger = logging.getLogger(__name__)
 
 # The baseline families, in the order they run; `vectornet experiment baselines --methods` picks a subset.
-METHODS: Final = ("constant_velocity", "nearest_neighbor", "lstm", "convnet")
+METHODS: Final = ("constant_velocity", "nearest_neighbor", "lstm", "convnet", "vectornet")
+# The results key of the VectorNet trained on the ConvNet's subset: the paper's full model (map + agents, node
+# completion, 3x64 subgraph, 1x64 global graph).
+SUBSET_VECTORNET: Final = "VectorNet on the ConvNet's subset"
+SUBSET_VECTORNET_CELL: Final = AblationCell("map+agents", True)
 
 
 @dataclass(frozen=True)
@@ -173,5 +180,12 @@ def run_baselines(
         runs[cell.name], sizes[cell.name] = str(run_root / cell.name), result["train_samples"]
         histories[cell.name] = curve(result["history"])
         logger.info("%s done in %.0f s", cell.name, result["seconds"])
+    if "vectornet" in methods:
+        vn = train_cell(SUBSET_VECTORNET_CELL, train, val, replace(schedule, max_train_samples=conv_limit),
+                        run_root / "vectornet", hz=hz)
+        results[SUBSET_VECTORNET] = vn["metrics"]
+        runs[SUBSET_VECTORNET], sizes[SUBSET_VECTORNET] = vn["run_dir"], vn["train_samples"]
+        histories[SUBSET_VECTORNET] = vn["history"]
+        logger.info("%s (%d samples) done in %.0f s", SUBSET_VECTORNET, vn["train_samples"], vn["seconds"])
     return {"methods": results, "convnet": rows, "runs": runs, "histories": histories, "train_samples": sizes,
             "val_samples": len(val), "schedule": schedule.to_dict()}

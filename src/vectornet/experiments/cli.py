@@ -49,6 +49,8 @@ _ABLATIONS_EXAMPLES: Final = """examples:
   # Table 2's cells at the paper's schedule under a second seed, as one-thread processes that merge their results
   vectornet experiment ablations --epochs 25 --threads 1 --seed 1 --merge --cells none_nc0_s3x64_g1x64 &
   vectornet experiment ablations --epochs 25 --threads 1 --seed 1 --merge --cells map_nc0_s3x64_g1x64 &
+  # the same cell again after an interruption: it goes on from its last finished epoch
+  vectornet experiment ablations --epochs 25 --threads 1 --seed 1 --merge --resume --cells map_nc0_s3x64_g1x64
 """
 _FLOPS_EXAMPLES: Final = """examples:
   # Table 4: VectorNet per target and vs n targets, the R18 variants; a multiply-add is 2 FLOPs
@@ -138,6 +140,9 @@ def add_experiment_parser(subparsers: Any) -> None:
     p.add_argument("--merge", action="store_true",
                    help="add the cells to <dataset>-ablations.json instead of replacing it: other cells, or the same "
                         "cells under another --seed (the schedule must otherwise match the file's)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue a cell stopped before its last epoch from its last.pt (same schedule, data and "
+                        "model; checked) instead of training it again")
 
     # FLOPs are counted on the paper's average scene: no data, training or threads.
     p = add("flops", "FLOPs and parameters of VectorNet and the ResNet-18 variants (Table 4)", _FLOPS_EXAMPLES)
@@ -206,7 +211,7 @@ def run_experiment(args: argparse.Namespace, argv: Sequence[str] | None = None) 
         print(format_table(out["methods"]))
     else:
         cells = cells_by_key(args.cells) if args.cells else None
-        out = report.run_dataset_ablations(setup, args.dataset, cells, merge=args.merge)
+        out = report.run_dataset_ablations(setup, args.dataset, cells, merge=args.merge, resume=args.resume)
         for r in out["cells"]:
             print(f"{r['key']}: " + ", ".join(f"{k}={v:.3f}" for k, v in r["metrics"].items() if k != "samples"))
     return 0

@@ -41,6 +41,7 @@ from vectornet.experiments.schedule import METRICS_CSV, Schedule, read_metrics_c
 from vectornet.experiments.tables import (
     DATASET_LABELS,
     best_convnet,
+    convnet_rival,
     growth_table,
     table1,
     table2,
@@ -252,7 +253,7 @@ def merge_ablations(existing: Mapping[str, Any], new: Mapping[str, Any], path: P
 
 
 def run_dataset_ablations(setup: ExperimentSetup, dataset: str, cells: list[AblationCell] | None = None, *,
-                          merge: bool = False) -> dict[str, Any]:
+                          merge: bool = False, resume: bool = False) -> dict[str, Any]:
     """Run the VectorNet ablations on ``dataset`` and write ``<results>/<dataset>-ablations.json``.
 
     Args:
@@ -261,13 +262,15 @@ def run_dataset_ablations(setup: ExperimentSetup, dataset: str, cells: list[Abla
         cells: the cells to train (default: the whole grid).
         merge: add the cells to the file's instead of replacing it (see :func:`merge_ablations`), for cells or
             seeds run as separate processes; runs merging into the same file at once are serialised by a lock.
+        resume: continue each cell from the ``last.pt`` of an earlier, interrupted run of it.
     """
     path = results_path(setup.results_dir, dataset, ABLATIONS_JSON)
     train, val = _stores(setup, dataset)
     if merge and path.is_file():  # before training, so a mismatch costs nothing
         check_mergeable(read_json(path), _provenance(setup, dataset, train, val, 0.0), path, _ABLATION_MERGE_FREE)
     t0 = time.perf_counter()
-    out = run_ablations(train, val, setup.schedule, setup.work_dir / "runs" / dataset / "ablations", cells=cells)
+    out = run_ablations(train, val, setup.schedule, setup.work_dir / "runs" / dataset / "ablations", cells=cells,
+                        resume=resume)
     out["provenance"] = _provenance(setup, dataset, train, val, time.perf_counter() - t0)
     _write_merged(path, out, merge_ablations if merge else None)
     return out
@@ -406,15 +409,20 @@ def findings(results: Mapping[str, Mapping[str, Any]], flops: Mapping[str, Any],
                       "comparisons above to test the paper's claims; rerun with more epochs and samples "
                       "(benchmarks/gpu.sh).")
     if paper_dataset(dataset) == "argoverse1" and dataset != "synthetic":
-        if best and all_yes:
+        rival = convnet_rival(results, dataset, best[0]) if best else None
+        if best and rival:
             vn_g = flops.get("vectornet", {}).get("gflops_per_target", math.nan)
             conv_g = next((r.get("gflops", math.nan) for r in res.get("baselines", {}).get("convnet", [])
                            if r["name"] == best[0]), math.nan)
-            ok = _de3(all_yes) < _de3(best[1])
+            ok = _de3(rival[1]) < _de3(best[1])
             out.append(f"{label}: VectorNet beats the best ConvNet with a fraction of its FLOPs: {_verdict(ok)}; "
-                       f"DE@3s {_de3(all_yes):.2f} m (VectorNet, map + agents, node completion) vs "
-                       f"{_de3(best[1]):.2f} m ({best[0]}), {vn_g:.3f} vs {conv_g:.2f} GFLOPs per target "
-                       f"({vn_g / conv_g:.1%} of the ConvNet's).")
+                       f"DE@3s {_de3(rival[1]):.2f} m ({rival[0]}) vs "
+                       f"{_de3(best[1]):.2f} m ({best[0]}, same samples), {vn_g:.3f} vs {conv_g:.2f} GFLOPs per "
+                       f"target ({vn_g / conv_g:.1%} of the ConvNet's).")
+        elif best and all_yes:
+            out.append(f"{label}: VectorNet beats the best ConvNet: {_verdict(None)} (the ConvNet trained on other "
+                       f"samples than every VectorNet; run `experiment baselines --methods vectornet` with its "
+                       "--convnet-max-train-samples).")
         else:
             out.append(f"{label}: VectorNet beats the best ConvNet: {_verdict(None)}.")
     return out + caveat

@@ -12,6 +12,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Final
 
 from vectornet.experiments.ablations import TABLE2_CELLS, TABLE3_CELLS, cell_runs, find_cell
+from vectornet.experiments.baselines import SUBSET_VECTORNET, SUBSET_VECTORNET_CELL
 from vectornet.experiments.paper import QUAD_KEYS, TABLE1, TABLE2, TABLE3, TABLE4, TABLE5, convnet_name, paper_dataset
 
 DATASET_LABELS: Final = {"waymo": "Waymo (in-house protocol)", "argoverse1": "Argoverse 1", "synthetic": "Synthetic"}
@@ -165,6 +166,34 @@ def best_convnet(results: Results, dataset: str) -> tuple[str, Mapping[str, floa
     return str(best["name"]), best["metrics"]
 
 
+def convnet_rival(results: Results, dataset: str, convnet: str) -> tuple[str, Mapping[str, float]] | None:
+    """The paper's full VectorNet trained on as many samples as the ConvNet ``convnet``, with a label.
+
+    That is the baselines' VectorNet on the ConvNet's subset when there is one of that size, else Table 2's
+    "map + agents, node completion" cell when the ConvNet trained on the ablations' training set; None when
+    neither was trained on the ConvNet's data, since a comparison across training-set sizes says nothing.
+    """
+    res = results.get(dataset, {})
+    sizes = res.get("baselines", {}).get("train_samples", {})
+    n = sizes.get(convnet)
+    subset = res.get("baselines", {}).get("methods", {}).get(SUBSET_VECTORNET)
+    if n is None:
+        return None
+    if subset is not None and sizes.get(SUBSET_VECTORNET) == n:
+        return f"VectorNet w node compl., on the ConvNet's {n:,} samples", subset
+    runs = cell_runs(res.get("ablations", {}), SUBSET_VECTORNET_CELL)
+    if runs and {int(r.get("train_samples", -1)) for r in runs} == {n}:
+        metrics = find_cell(res.get("ablations", {}), SUBSET_VECTORNET_CELL)
+        return f"VectorNet w node compl. ({n:,} samples)", metrics if metrics is not None else {}
+    return None
+
+
+def _samples(res: Mapping[str, Any], name: str) -> str:
+    """``"N samples"`` a baseline trained on, or "? samples" when the file does not say."""
+    n = res.get("baselines", {}).get("train_samples", {}).get(name)
+    return f"{int(n):,} samples" if n is not None else "? samples"
+
+
 def table5(results: Results, dataset: str) -> str:
     """Table 5 (K=1) for one dataset: baselines, best ConvNet, VectorNet without and with node completion."""
     res = results.get(dataset, {})
@@ -181,12 +210,17 @@ def table5(results: Results, dataset: str) -> str:
     ]
     paper_best = TABLE5["best ConvNet (R18-k3-t-r400, val)"] if argo else (TABLE4["R18-k3-t-r400"][2]["inhouse"],
                                                                           TABLE1[(400, 3, "traj")]["inhouse"][3])
-    rows.append((f"best ConvNet ({best[0] if best else 'not run'}; paper: R18-k3-t-r400)", best[1] if best else None,
-                 paper_best))
+    rows.append((f"best ConvNet ({best[0] + ', ' + _samples(res, best[0]) if best else 'not run'}; "
+                 "paper: R18-k3-t-r400)", best[1] if best else None, paper_best))
     for nc, label in ((False, "VectorNet w/o node compl."), (True, "VectorNet w node compl.")):
         target = next(c for c in TABLE2_CELLS if c.context == "map+agents" and c.node_completion == nc)
         paper_quad = TABLE2[("map+agents", nc)][paper_dataset(dataset)]
         rows.append((label, find_cell(abl, target), (paper_quad[2], paper_quad[3])))
+    subset = methods.get(SUBSET_VECTORNET)
+    if subset is not None:
+        quad = TABLE2[("map+agents", True)][paper_dataset(dataset)]
+        rows.append((f"VectorNet w node compl., on the ConvNet's {_samples(res, SUBSET_VECTORNET)}", subset,
+                     (quad[2], quad[3])))
     lines = _header(["Model", "DE@3s (ours / paper)", "ADE (ours / paper)"])
     for name, ours, paper in rows:
         lines.append(_row([name, cell(ours.get("DE@3s") if ours else None, paper[0] if paper else None),

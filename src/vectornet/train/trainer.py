@@ -334,7 +334,9 @@ def train(
             ddp = DistributedDataParallel(model, device_ids=[device] if device.type == "cuda" else None,
                                           find_unused_parameters=model_config.node_completion)
         logs = _Logs(out, tensorboard=tc.tensorboard, resume_epoch=start_epoch) if ctx.is_main else None
-        history: list[dict[str, float]] = []
+        # A resumed run's history starts with the epochs before its checkpoint, as an uninterrupted run's would.
+        history: list[dict[str, float]] = [] if logs is None else [
+            {k: float(v) for k, v in r.items() if v != ""} for r in logs.rows]
         started = time.perf_counter()
         try:
             for epoch in range(start_epoch, tc.epochs):
