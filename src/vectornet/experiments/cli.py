@@ -96,7 +96,8 @@ def _common(p: argparse.ArgumentParser, *, epochs: int, max_train: int | None = 
 
 def _convnet_args(p: argparse.ArgumentParser, default_grid: str, conv_max: int | None = None) -> None:
     p.add_argument("--convnet-max-train-samples", type=int, default=conv_max, metavar="N",
-                   help=_none_means("smaller training subset for the ConvNet", conv_max, "--max-train-samples"))
+                   help=_none_means("smaller training subset for the ConvNet and the VectorNet of --methods vectornet",
+                                    conv_max, "--max-train-samples"))
     p.add_argument("--convnet-grid", default=default_grid, choices=["paper", "full", "custom", "none"],
                    help="paper: Table 1's 8 cells; full: r100/200/400 x k3/5/7 x 4 crops; custom: the lists below")
     p.add_argument("--resolutions", type=int, nargs="+", default=[100], metavar="PX",
@@ -124,7 +125,8 @@ def add_experiment_parser(subparsers: Any) -> None:
     p.add_argument("--output", type=Path, default=DEFAULT_RESULTS, metavar="DIR",
                    help="results folder (<dataset>-baselines.json)")
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS, metavar="METHOD",
-                   help=f"the baseline families to run, of {', '.join(METHODS)}")
+                   help=f"the baseline families to run, of {', '.join(METHODS)} (the paper's VectorNet on the "
+                        "ConvNet's training subset, for Table 5)")
     p.add_argument("--merge", action="store_true",
                    help="add the results to <dataset>-baselines.json instead of replacing it (the schedule must "
                         "match the file's but for the training-subset sizes)")

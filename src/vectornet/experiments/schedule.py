@@ -36,7 +36,8 @@ class Schedule:
         lr_decay: step decay factor (the paper: 0.3).
         lr_decay_every: epochs between decays (the paper: 5).
         max_train_samples: train on a seeded random subset of this many samples; None uses all.
-        convnet_max_train_samples: a smaller subset for the (slow on CPU) ConvNet; None uses max_train_samples.
+        convnet_max_train_samples: a smaller subset for the (slow on CPU) ConvNet and the baselines' VectorNet
+            compared with it; None uses max_train_samples.
         max_val_samples: validate on a seeded random subset of this many samples; None uses all.
         seed: seed of the model initialisation, data order, subsets and node-completion masks.
         device: "cpu", "cuda" or "auto".
@@ -70,7 +71,7 @@ class Schedule:
         limit = self.max_train_samples
         subset = "all training samples" if limit is None else f"{limit} training samples"
         conv = self.convnet_max_train_samples
-        conv_text = f" ({conv} for the ConvNet)" if conv is not None else ""
+        conv_text = f" ({conv} for the ConvNet and the VectorNet trained beside it)" if conv is not None else ""
         val = "all validation samples" if self.max_val_samples is None else f"{self.max_val_samples} validation samples"
         return (f"Adam lr {self.lr:g} x{self.lr_decay:g} every {self.lr_decay_every} epochs, {self.epochs} epochs, "
                 f"batch {self.batch_size}, {subset}{conv_text}, {val}, seed {self.seed}")
