@@ -176,15 +176,15 @@ def convnet_rival(results: Results, dataset: str, convnet: str) -> tuple[str, Ma
     res = results.get(dataset, {})
     sizes = res.get("baselines", {}).get("train_samples", {})
     n = sizes.get(convnet)
-    subset = res.get("baselines", {}).get("methods", {}).get(SUBSET_VECTORNET)
     if n is None:
         return None
+    subset = res.get("baselines", {}).get("methods", {}).get(SUBSET_VECTORNET)
     if subset is not None and sizes.get(SUBSET_VECTORNET) == n:
         return f"VectorNet w node compl., on the ConvNet's {n:,} samples", subset
     runs = cell_runs(res.get("ablations", {}), SUBSET_VECTORNET_CELL)
-    if runs and {int(r.get("train_samples", -1)) for r in runs} == {n}:
-        metrics = find_cell(res.get("ablations", {}), SUBSET_VECTORNET_CELL)
-        return f"VectorNet w node compl. ({n:,} samples)", metrics if metrics is not None else {}
+    cell = find_cell(res.get("ablations", {}), SUBSET_VECTORNET_CELL)
+    if cell is not None and {int(r.get("train_samples", -1)) for r in runs} == {n}:
+        return f"VectorNet w node compl. ({n:,} samples)", cell
     return None
 
 
