@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
 import platform
 import resource
@@ -302,12 +301,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def markdown(result: dict[str, Any]) -> str:
+    # (label, figure, the fp32 figure whose reference and goal it is held to, format)
     rows = [
-        ("training (targets/s)", "train_targets_per_s", "{:.0f}"),
-        ("inference (targets/s)", "inference_targets_per_s", "{:.0f}"),
-        ("batch-1 latency (ms)", "batch1_latency_ms", "{:.3f}"),
-        ("training, bf16 autocast (targets/s)", "train_bf16_targets_per_s", "{:.0f}"),
-        ("inference, bf16 autocast (targets/s)", "inference_bf16_targets_per_s", "{:.0f}"),
+        ("training (targets/s)", "train_targets_per_s", "train_targets_per_s", "{:.0f}"),
+        ("inference (targets/s)", "inference_targets_per_s", "inference_targets_per_s", "{:.0f}"),
+        ("batch-1 latency (ms)", "batch1_latency_ms", "batch1_latency_ms", "{:.3f}"),
+        ("training, bf16 autocast (targets/s)", "train_bf16_targets_per_s", "train_targets_per_s", "{:.0f}"),
+        ("inference, bf16 autocast (targets/s)", "inference_bf16_targets_per_s", "inference_targets_per_s", "{:.0f}"),
     ]
     setup = result["setup"]
     lines = ["# Model speed (paper average scene, batch 64)", ""]
@@ -323,11 +323,7 @@ def markdown(result: dict[str, Any]) -> str:
         "Best over the thread counts (and, for inference, the runtimes) tried; per-thread figures in model_speed.json.",
         "", "| figure | ours | reference | goal (5x) | vs reference | goal met |", "|---|---|---|---|---|---|",
     ]
-    for label, key, fmt in rows:
-        if key not in result:  # a record from before the bf16 figures
-            continue
-        # The reference and the goal are fp32 figures; bf16 rows are held to the same ones.
-        ref_key = key.replace("_bf16", "")
+    for label, key, ref_key, fmt in rows:
         ours, ref, goal = result[key], REFERENCE[ref_key], GOAL[ref_key]
         lower = key == "batch1_latency_ms"
         speedup = ref / ours if lower else ours / ref
@@ -335,7 +331,7 @@ def markdown(result: dict[str, Any]) -> str:
         lines.append(f"| {label} | {fmt.format(ours)} | {ref:g} | {goal:g} | {speedup:.1f}x | "
                      f"{'yes' if met else 'no'} |")
     lines += ["", f"Fastest batch-1 runtime: {result['batch1_latency_runtime']}; fastest batch-64 inference: "
-              f"{result.get('inference_runtime', 'eager')} (bf16: {result.get('inference_bf16_runtime', 'eager')}). "
+              f"{result['inference_runtime']} (bf16: {result['inference_bf16_runtime']}). "
               "bf16 (`train.precision=bf16`, `--precision bf16`) is faster only on a CPU with native bfloat16 "
               "(AVX-512 bf16 or AMX); docs/experiments.md gives its accuracy.", "",
               "| threads | train targets/s | bf16 train targets/s | inference targets/s | batch-1 ms "
@@ -343,7 +339,7 @@ def markdown(result: dict[str, Any]) -> str:
               "|---|---|---|---|---|---|---|---|"]
     for threads, r in result["by_threads"].items():
         lines.append(
-            f"| {threads} | {r['train_targets_per_s']:.0f} | {r.get('train_bf16_targets_per_s', math.nan):.0f} | "
+            f"| {threads} | {r['train_targets_per_s']:.0f} | {r['train_bf16_targets_per_s']:.0f} | "
             f"{r['inference_targets_per_s']:.0f} | "
             f"{r['batch1_latency_ms']:.3f} | {100 * r['inference_fraction_of_matmul_peak']:.1f}% "
             f"(of {r['machine_matmul_gflops_per_s']:.1f} GFLOP/s) | {r['inference_bf16_targets_per_s']:.0f} | "
@@ -377,7 +373,7 @@ def markdown(result: dict[str, Any]) -> str:
                      f"{setup.get('compile_options', {})}), compiled in {c['compile_s']:.0f} s: " + ", ".join(
             f"{t} thread(s) batch-1 {c[f'batch1_latency_ms_{t}_threads']:.3f} ms / inference "
             f"{c[f'inference_targets_per_s_{t}_threads']:.0f} targets/s (bf16 "
-            f"{c.get(f'inference_bf16_targets_per_s_{t}_threads', math.nan):.0f})" for t in setup["threads"]) + ".")
+            f"{c[f'inference_bf16_targets_per_s_{t}_threads']:.0f})" for t in setup["threads"]) + ".")
     lines += [
         "",
         f"- FLOPs per target (matmuls, 2 per multiply-add): {result['flops_per_target'] / 1e6:.1f} M "

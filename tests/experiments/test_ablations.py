@@ -18,6 +18,7 @@ from vectornet.experiments.ablations import (
     cells_by_key,
     find_cell,
     run_ablations,
+    table2_cell,
     train_cell,
 )
 from vectornet.experiments.paper import TABLE2, TABLE3
@@ -29,6 +30,7 @@ def test_table2_cells_match_the_paper() -> None:
     assert [(c.context, c.node_completion) for c in TABLE2_CELLS] == list(TABLE2)
     # The context rows keep the paper's default architecture.
     assert {(c.subgraph_layers, c.hidden, c.global_layers, c.global_width) for c in TABLE2_CELLS} == {(3, 64, 1, 64)}
+    assert table2_cell("map", True) == AblationCell("map", True) and table2_cell("none", False) == TABLE2_CELLS[0]
 
 
 def test_table3_cells_match_the_paper() -> None:

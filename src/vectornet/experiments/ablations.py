@@ -61,6 +61,11 @@ TABLE3_CELLS: Final = (
 )
 
 
+def table2_cell(context: str, node_completion: bool) -> AblationCell:
+    """The cell of Table 2 with this context and node completion (the default architecture)."""
+    return next(c for c in TABLE2_CELLS if c.context == context and c.node_completion == node_completion)
+
+
 def ablation_grid() -> list[AblationCell]:
     """The distinct cells of Tables 2 and 3, Table 2 first (9 cells)."""
     return list(dict.fromkeys((*TABLE2_CELLS, *TABLE3_CELLS)))

@@ -26,12 +26,12 @@ import torch
 
 from vectornet.cpu import cpu_name
 from vectornet.experiments.ablations import (
-    TABLE2_CELLS,
     AblationCell,
     cell_runs,
     find_cell,
     run_ablations,
     seeded_cells,
+    table2_cell,
 )
 from vectornet.experiments.baselines import METHODS, ConvNetCell, run_baselines
 from vectornet.experiments.datasets import dataset_spec, load_dataset
@@ -336,17 +336,13 @@ def _verdict(ok: bool | None) -> str:
     return "**not measured**" if ok is None else ("**confirmed**" if ok else "**not confirmed**")
 
 
-def _table2_cell(context: str, nc: bool) -> AblationCell:
-    return next(c for c in TABLE2_CELLS if c.context == context and c.node_completion == nc)
-
-
 def _table2_metrics(results: Mapping[str, Any], context: str, nc: bool) -> Mapping[str, float] | None:
-    return find_cell(results.get("ablations", {}), _table2_cell(context, nc))
+    return find_cell(results.get("ablations", {}), table2_cell(context, nc))
 
 
 def _seed_range(results: Mapping[str, Any], context: str, nc: bool) -> float:
     """The DE@3s range over the seeds of a Table 2 cell (0 with one seed)."""
-    values = [float(r["metrics"]["DE@3s"]) for r in cell_runs(results.get("ablations", {}), _table2_cell(context, nc))]
+    values = [float(r["metrics"]["DE@3s"]) for r in cell_runs(results.get("ablations", {}), table2_cell(context, nc))]
     return max(values) - min(values) if values else 0.0
 
 

@@ -11,7 +11,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any, Final
 
-from vectornet.experiments.ablations import TABLE2_CELLS, TABLE3_CELLS, cell_runs, find_cell
+from vectornet.experiments.ablations import TABLE2_CELLS, TABLE3_CELLS, cell_runs, find_cell, table2_cell
 from vectornet.experiments.baselines import SUBSET_VECTORNET, SUBSET_VECTORNET_CELL
 from vectornet.experiments.paper import QUAD_KEYS, TABLE1, TABLE2, TABLE3, TABLE4, TABLE5, convnet_name, paper_dataset
 
@@ -136,7 +136,7 @@ def table4(results: Results, flops: Mapping[str, Any], datasets: Sequence[str]) 
             ours_p = vn.get("params")
             flops_text = f"{fmt(ours_g, 3)}G×n / {gflops:.3f}G×n"
             nc = name.endswith("w aux.")
-            target = next(c for c in TABLE2_CELLS if c.context == "map+agents" and c.node_completion == nc)
+            target = table2_cell("map+agents", nc)
         else:
             # Crop variants share the backbone of the kernel/resolution variant (the crop costs no convolution).
             backbone = name.replace("-c3-", "-c1-").replace("-c5-", "-c1-").replace("-t-", "-c1-")
@@ -212,15 +212,14 @@ def table5(results: Results, dataset: str) -> str:
                                                                           TABLE1[(400, 3, "traj")]["inhouse"][3])
     rows.append((f"best ConvNet ({best[0] + ', ' + _samples(res, best[0]) if best else 'not run'}; "
                  "paper: R18-k3-t-r400)", best[1] if best else None, paper_best))
+    # The paper's (DE@3s, ADE) of VectorNet with map + agents, without and with node completion.
+    paper_vn = {nc: TABLE2[("map+agents", nc)][paper_dataset(dataset)][2:4] for nc in (False, True)}
     for nc, label in ((False, "VectorNet w/o node compl."), (True, "VectorNet w node compl.")):
-        target = next(c for c in TABLE2_CELLS if c.context == "map+agents" and c.node_completion == nc)
-        paper_quad = TABLE2[("map+agents", nc)][paper_dataset(dataset)]
-        rows.append((label, find_cell(abl, target), (paper_quad[2], paper_quad[3])))
+        rows.append((label, find_cell(abl, table2_cell("map+agents", nc)), paper_vn[nc]))
     subset = methods.get(SUBSET_VECTORNET)
     if subset is not None:
-        quad = TABLE2[("map+agents", True)][paper_dataset(dataset)]
         rows.append((f"VectorNet w node compl., on the ConvNet's {_samples(res, SUBSET_VECTORNET)}", subset,
-                     (quad[2], quad[3])))
+                     paper_vn[True]))
     lines = _header(["Model", "DE@3s (ours / paper)", "ADE (ours / paper)"])
     for name, ours, paper in rows:
         lines.append(_row([name, cell(ours.get("DE@3s") if ours else None, paper[0] if paper else None),
