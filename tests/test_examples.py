@@ -237,3 +237,35 @@ def test_record_runs_re_measures_each_seed_and_records_its_provenance(tmp_path: 
         result["groups"]["no_context"]["first_group_DE@3s_reduction"])
     assert merged["provenance"]["commands"] == ["c1", "c2"]
     assert merged["provenance"]["additions"][0]["groups"] == {"vectornet": [0], "no_context": [0]}
+
+    # Recorded groups of another file are taken as they are, in the order given, with that file's commands.
+    copied_path = tmp_path / "copied.json"
+    assert record.main(["--output", str(copied_path), "--group", "shipped", f"{out}#no_context",
+                        "--group", "earlier", f"{merged_path}#vectornet", "--command", "c3"]) == 0
+    copied = json.loads(copied_path.read_text())
+    assert list(copied["groups"]) == ["shipped", "earlier"]
+    assert copied["groups"]["shipped"]["runs"] == result["groups"]["no_context"]["runs"]
+    assert copied["groups"]["earlier"]["summary"] == group["summary"]
+    assert copied["provenance"]["commands"] == ["the training command", "c1", "c2", "c3"]
+    with pytest.raises(SystemExit, match="no group 'other'"):
+        record.main(["--output", str(copied_path), "--group", "x", f"{out}#other"])
+
+    # --val pools caches: every metric is the sample-weighted mean of the caches'.
+    other_tables, other = tmp_path / "other-tables", tmp_path / "cache-other"
+    write_tables([generate_scenario(i, 0) for i in range(4, 8)], other_tables)
+    assert main(["-q", "preprocess", "--format", "tables", "--input", str(other_tables), "--output", str(other),
+                 "--targets", "all", "--no-progress"]) == 0
+    scores = {}
+    for name, val in (("map", [caches["map"]]), ("other", [other]), ("both", [caches["map"], other])):
+        path = tmp_path / f"val-{name}.json"
+        assert record.main(["--output", str(path), "--group", "g", str(runs["map", 0]),
+                            "--val", *map(str, val)]) == 0
+        scores[name] = json.loads(path.read_text())
+    metric = {k: v["groups"]["g"]["runs"][0]["metrics"] for k, v in scores.items()}
+    assert metric["map"]["DE@3s"] == pytest.approx(first["metrics"]["DE@3s"])
+    assert metric["other"]["DE@3s"] != metric["map"]["DE@3s"]
+    weights = {k: metric[k]["samples"] for k in ("map", "other")}
+    assert metric["both"]["DE@3s"] == pytest.approx(
+        sum(metric[k]["DE@3s"] * w for k, w in weights.items()) / sum(weights.values()))
+    assert scores["both"]["constant_velocity"]["val_data"] == [str(caches["map"]), str(other)]
+    assert len(scores["both"]["groups"]["g"]["runs"][0]["val_data"]) == 2

@@ -67,6 +67,8 @@ def test_run_ablations_trains_each_cell_on_the_same_samples(tiny_store: Any, tmp
         assert (tmp_path / cell.key / "seed0" / "metrics.csv").is_file()
     assert {r["seed"] for r in out["cells"]} == {0}
     assert find_cell(out, AblationCell()) is None
+    # The tables measure the paper's factors: the default's left-right mirroring stays off in every cell.
+    assert load_checkpoint(tmp_path / cells[0].key / "seed0" / "last.pt")["run_config"]["train"]["mirror_prob"] == 0.0
 
 
 _SMALL: Any = AblationCell("map", True, subgraph_layers=1, hidden=16, global_width=16)

@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import fields, replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import pytest
@@ -144,28 +144,54 @@ def test_parse_override_yaml_scalars() -> None:
 
 
 def test_shipped_configs_give_the_default_and_the_papers_model() -> None:
-    paper = Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs" / "paper.yaml"
+    paper = load_config(Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs" / "paper.yaml")
     assert load_config().model_config() == ModelConfig()
-    assert load_config(paper).model_config() == ModelConfig.paper()
+    assert paper.model_config() == ModelConfig.paper()
+    # The paper trains without augmentation.
+    assert (paper.train.traj_nll, paper.train.mirror_prob) == ("gaussian", 0.0)
 
 
-def test_the_argoverse1_recipe_changes_only_the_loss_and_node_completion() -> None:
-    recipe = load_config(Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs" / "argoverse1.yaml")
-    assert recipe.model_config() == replace(ModelConfig(), node_completion=False)
-    assert recipe.train == replace(load_config().train, traj_nll="laplace")
-    assert recipe.data == load_config().data
+_CONFIGS = Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs"
+_RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 
 
-def test_the_k6_recipes_are_the_argoverse1_recipe_with_six_modes() -> None:
-    configs = Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs"
-    av1 = load_config(configs / "argoverse1.yaml")
-    av1_k6 = load_config(configs / "argoverse1-k6.yaml")
+def test_the_shipped_argoverse1_recipe_is_the_defaults() -> None:
+    shipped, defaults = load_config(_CONFIGS / "argoverse1-mirror.yaml"), load_config()
+    assert (shipped.model_config(), shipped.train, shipped.data) == (defaults.model_config(), defaults.train,
+                                                                      defaults.data)
+    assert shipped.model_config() == replace(ModelConfig(), node_completion=False)
+    assert (shipped.train.traj_nll, shipped.train.mirror_prob) == ("laplace", 0.5)
+
+
+def test_the_recorded_argoverse1_recipe_is_the_shipped_one_without_mirroring() -> None:
+    recorded, shipped = load_config(_CONFIGS / "argoverse1.yaml"), load_config(_CONFIGS / "argoverse1-mirror.yaml")
+    assert recorded.model_config() == shipped.model_config()
+    assert recorded.train == replace(shipped.train, mirror_prob=0.0)
+    assert recorded.data == shipped.data
+
+
+def test_the_recorded_shipped_model_was_trained_by_the_defaults() -> None:
+    # The README's best row, recorded as the group vectornet: what a user gets without options must be what it ran.
+    runs = json.loads((_RESULTS / "argoverse1-val-vectornet.json").read_text())["groups"]["vectornet"]
+    per_run = {"seed", "num_threads", "device", "progress", "tensorboard", "max_minutes", "prefetch"}
+    defaults = load_config()
+    expected = {k: v for k, v in asdict(defaults.train).items() if k not in per_run}
+    for run in runs["runs"]:
+        assert {k: v for k, v in run["config"]["train"].items() if k not in per_run} == expected
+        model = {k: v for k, v in run["config"]["model"].items() if k not in ("future_steps", "hz")}
+        assert ModelConfig.from_dict(model) == defaults.model_config()
+
+
+def test_the_k6_recipes_are_the_argoverse1_recipes_with_six_modes() -> None:
+    av1 = load_config(_CONFIGS / "argoverse1.yaml")
+    av1_k6 = load_config(_CONFIGS / "argoverse1-k6.yaml")
     assert av1_k6.model_config() == replace(av1.model_config(), modes=6)
     assert (av1_k6.train, av1_k6.data) == (av1.train, av1.data)
-    av2 = load_config(configs / "argoverse2.yaml")
-    assert av2.model_config() == replace(av1.model_config(), modes=6)
-    assert av2.train == av1.train
-    assert av2.data == replace(av1.data, targets="focal_and_scored", synthetic_protocol="argoverse2")
+    shipped = load_config(_CONFIGS / "argoverse1-mirror.yaml")
+    av2 = load_config(_CONFIGS / "argoverse2.yaml")
+    assert av2.model_config() == replace(shipped.model_config(), modes=6)
+    assert av2.train == shipped.train
+    assert av2.data == replace(shipped.data, targets="focal_and_scored", synthetic_protocol="argoverse2")
     # The horizon and rate are the training data's: 6 s at 10 Hz for an Argoverse 2 cache.
     fitted = av2.for_data(hz=10.0, future_steps=60, origin="an Argoverse 2 cache").model_config()
     assert (fitted.future_steps, fitted.hz, fitted.modes) == (60, 10.0, 6)

@@ -43,7 +43,7 @@ train:
   alpha: 1.0
   traj_nll: laplace     # beyond the paper: its mean is the spatial median (measured better); gaussian: the paper's
   nll_beta: 0.0         # 0: the plain NLL (the paper's); in (0, 1]: beta-NLL, each step weighted by its scale
-  mirror_prob: 0.0      # beyond the paper: mirror a training scene left-right with this probability
+  mirror_prob: 0.5      # beyond the paper: mirror a training scene left-right with this probability; 0: off
   ema_decay: 0.0        # beyond the paper: evaluate a moving average of the weights (e.g. 0.999); 0: off
   seed: 0
   device: auto

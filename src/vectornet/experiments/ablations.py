@@ -118,7 +118,9 @@ def train_cell(cell: AblationCell, train: Any, val: Any, schedule: Schedule, run
         train=TrainConfig(epochs=schedule.epochs, batch_size=schedule.batch_size,
                           eval_batch_size=schedule.eval_batch_size, lr=schedule.lr, lr_decay=schedule.lr_decay,
                           lr_decay_every=schedule.lr_decay_every, seed=schedule.seed,
-                          device=schedule.device, tensorboard=False, progress=False),  # type: ignore[arg-type]
+                          device=schedule.device,  # type: ignore[arg-type]
+                          # The tables measure the paper's factors, so no augmentation beyond the paper.
+                          mirror_prob=0.0, tensorboard=False, progress=False),
     )
     resume = resume and (run_dir / LAST).is_file()
     if resume:

@@ -105,7 +105,8 @@ class TrainConfig:
         nll_beta: β of the β-NLL trajectory loss (either density, :func:`vectornet.losses.trajectory_loss`); 0 is the
             plain NLL (the paper's).
         mirror_prob: probability that a training scene is mirrored left-right in its target frame
-            (:mod:`vectornet.data.augment`, beyond the paper); 0 disables the augmentation.
+            (:mod:`vectornet.data.augment`, beyond the paper); 0 disables the augmentation. The default, 0.5,
+            measured better on Argoverse 1 val over three seeds (docs/experiments.md).
         ema_decay: beyond the paper: validate, checkpoint and evaluate an exponential moving average of the
             weights with this decay per step (warmed up as ``min(decay, (1 + n) / (10 + n))``); 0 disables it.
         seed: seed of the model initialisation, the data order and the node-completion masks.
@@ -131,7 +132,7 @@ class TrainConfig:
     alpha: float = 1.0
     traj_nll: Literal["gaussian", "laplace"] = "laplace"
     nll_beta: float = 0.0
-    mirror_prob: float = 0.0
+    mirror_prob: float = 0.5
     ema_decay: float = 0.0
     seed: int = 0
     device: DeviceName = "auto"
