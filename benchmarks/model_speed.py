@@ -395,29 +395,39 @@ def write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+def write_results(output: Path, stem: str, result: dict[str, Any], summary: str) -> None:
+    """``output/stem.json`` and ``output/stem.md``, each written atomically; the summary is printed too."""
+    output.mkdir(parents=True, exist_ok=True)
+    write_atomic(output / f"{stem}.json", json.dumps(result, indent=2) + "\n")
+    write_atomic(output / f"{stem}.md", summary)
+    print(summary)
+
+
+def timing_parser(doc: str | None, repeats: int) -> argparse.ArgumentParser:
+    """The options every model timing takes: batch size, repeats, inner calls, warm-up calls, output folder."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0] if doc else None)
     parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--repeats", type=int, default=repeats)
+    parser.add_argument("--inner", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--output", type=Path, default=RESULTS)
+    return parser
+
+
+def main() -> None:
+    parser = timing_parser(__doc__, repeats=7)
     parser.add_argument(
         "--threads", type=lambda text: [int(t) for t in text.split(",")], default=[1, os.cpu_count() or 1],
         help="comma-separated intra-op thread counts to measure (default: 1 and all cores)",
     )
-    parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--inner", type=int, default=5)
-    parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--matmul-size", type=int, default=2048)
     parser.add_argument("--compile", action="store_true",
                         help="also time the compiled runtime (vectornet.compiled.CompiledModel) at batch 64 and 1 "
                              "(compiles once)")
     parser.add_argument("--onnx", action="store_true", help="also time ONNX Runtime at batch 1 (exports the model)")
-    parser.add_argument("--output", type=Path, default=RESULTS)
     args = parser.parse_args()
     result = run(args)
-    summary = markdown(result)
-    args.output.mkdir(parents=True, exist_ok=True)
-    write_atomic(args.output / "model_speed.json", json.dumps(result, indent=2) + "\n")
-    write_atomic(args.output / "model_speed.md", summary)
-    print(summary)
+    write_results(args.output, "model_speed", result, markdown(result))
 
 
 if __name__ == "__main__":

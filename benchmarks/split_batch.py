@@ -35,7 +35,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from model_speed import MODEL, RESULTS, median_seconds, train_step, write_atomic
+from model_speed import MODEL, median_seconds, timing_parser, train_step, write_results
 from vectornet.cpu import cpu_name, retain_freed_memory
 from vectornet.data.paper_scene import paper_average_sample
 from vectornet.data.sample import Batch, collate
@@ -161,20 +161,11 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
-    parser.add_argument("--batch", type=int, default=64)
+    parser = timing_parser(__doc__, repeats=5)
     parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--inner", type=int, default=5)
-    parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--output", type=Path, default=RESULTS)
     args = parser.parse_args()
     result = run(args)
-    summary = markdown(result)
-    args.output.mkdir(parents=True, exist_ok=True)
-    write_atomic(args.output / "split_batch.json", json.dumps(result, indent=2) + "\n")
-    write_atomic(args.output / "split_batch.md", summary)
-    print(summary)
+    write_results(args.output, "split_batch", result, markdown(result))
 
 
 if __name__ == "__main__":
