@@ -52,6 +52,12 @@ def halves(batch_size: int) -> tuple[Batch, list[Batch]]:
     return collate(samples), [collate(samples[:cut]), collate(samples[cut:])]
 
 
+def fresh_model() -> VectorNet:
+    """The timed model in training mode, initialised from the same seed for every way."""
+    torch.manual_seed(0)
+    return VectorNet(MODEL).train()
+
+
 def python_threads_step(model: VectorNet, parts: list[Batch]) -> Callable[[], object]:
     """One Adam step whose two half-batch forward/backward passes run in two Python threads."""
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
@@ -81,8 +87,7 @@ def _ddp_rank(rank: int, port: int, args: argparse.Namespace, out: str) -> None:
     torch.set_num_threads(1)
     retain_freed_memory()
     _, parts = halves(args.batch)
-    torch.manual_seed(0)
-    net = VectorNet(MODEL).train()
+    net = fresh_model()
     model = torch.nn.parallel.DistributedDataParallel(net)
     # model_speed's step draws the node-completion mask from the model it is given, as the trainer does.
     model.sample_node_mask = net.sample_node_mask  # type: ignore[assignment]
@@ -109,15 +114,11 @@ def one_round(args: argparse.Namespace, batch: Batch, parts: list[Batch]) -> dic
     figures: dict[str, float] = {}
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        torch.manual_seed(0)
-        model = VectorNet(MODEL).train()
-        seconds = median_seconds(train_step(model, batch, torch.Generator().manual_seed(0)), args.repeats,
+        seconds = median_seconds(train_step(fresh_model(), batch, torch.Generator().manual_seed(0)), args.repeats,
                                  args.inner, args.warmup)
         figures[f"intra_op_{threads}"] = args.batch / seconds
     torch.set_num_threads(1)
-    torch.manual_seed(0)
-    model = VectorNet(MODEL).train()
-    figures["python_threads"] = args.batch / median_seconds(python_threads_step(model, parts), args.repeats,
+    figures["python_threads"] = args.batch / median_seconds(python_threads_step(fresh_model(), parts), args.repeats,
                                                             args.inner, args.warmup)
     figures["ddp"] = args.batch / ddp_seconds(args)
     return figures

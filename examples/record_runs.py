@@ -17,7 +17,8 @@ are gone, stay in one file; each run records the hardware it was re-measured on.
 
 ``--val A B ...`` re-measures every run on these caches pooled (for example the validation windows of a dataset
 with several) instead of on its own validation cache. ``FILE.json#GROUP`` in place of a run folder takes the runs
-an earlier call recorded as ``GROUP`` in ``FILE`` (their folders may be gone), with that file's commands.
+an earlier call recorded as ``GROUP`` in ``FILE`` (their folders may be gone), with that file's commands; they are
+not re-measured, so they do not go with ``--val``.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ from vectornet.train.config import load_config
 from vectornet.train.evaluate import evaluate_constant_velocity, evaluate_model, headline_metrics
 
 KEYS: Final = ("ADE", "DE@1s", "DE@2s", "DE@3s")
+# ``FILE.json#GROUP``: the runs recorded as GROUP in a results file, told apart from a run folder by this mark.
+RECORDED: Final = ".json#"
 
 
 def _manifest(cache: str) -> dict[str, Any]:
@@ -143,8 +146,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--group {name} names no run folder")
         recorded[name] = []
         for d in dirs:
-            if "#" in d:
-                runs, commands = recorded_group(*d.split("#", 1))
+            if RECORDED in d:
+                if args.val:
+                    parser.error(f"--val re-measures run folders, but {d} takes recorded runs as they are")
+                runs, commands = recorded_group(*d.rsplit("#", 1))
                 recorded[name] += runs
                 copied_commands += commands
             else:

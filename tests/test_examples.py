@@ -249,6 +249,9 @@ def test_record_runs_re_measures_each_seed_and_records_its_provenance(tmp_path: 
     assert copied["provenance"]["commands"] == ["the training command", "c1", "c2", "c3"]
     with pytest.raises(SystemExit, match="no group 'other'"):
         record.main(["--output", str(copied_path), "--group", "x", f"{out}#other"])
+    # Recorded runs are not re-measured, so they do not mix with --val.
+    with pytest.raises(SystemExit):
+        record.main(["--output", str(copied_path), "--group", "x", f"{out}#no_context", "--val", str(caches["map"])])
 
     # --val pools caches: every metric is the sample-weighted mean of the caches'.
     other_tables, other = tmp_path / "other-tables", tmp_path / "cache-other"

@@ -18,6 +18,9 @@ from vectornet.train.config import (
     parse_override,
 )
 
+_CONFIGS = Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs"
+_RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
+
 
 def test_defaults_are_the_papers_schedule() -> None:
     cfg = load_config()
@@ -144,15 +147,11 @@ def test_parse_override_yaml_scalars() -> None:
 
 
 def test_shipped_configs_give_the_default_and_the_papers_model() -> None:
-    paper = load_config(Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs" / "paper.yaml")
+    paper = load_config(_CONFIGS / "paper.yaml")
     assert load_config().model_config() == ModelConfig()
     assert paper.model_config() == ModelConfig.paper()
     # The paper trains without augmentation.
     assert (paper.train.traj_nll, paper.train.mirror_prob) == ("gaussian", 0.0)
-
-
-_CONFIGS = Path(__file__).resolve().parents[2] / "src" / "vectornet" / "configs"
-_RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 
 
 def test_the_shipped_argoverse1_recipe_is_the_defaults() -> None:
