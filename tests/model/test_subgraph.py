@@ -6,8 +6,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from vectornet.cpu import torch_threads
 from vectornet.data.sample import Batch
-from vectornet.model.subgraph import PolylineSubgraph, relu_max_pool
+from vectornet.model.subgraph import PolylineSubgraph, relu_max_pool, weight_grad
 from vectornet.vectorize.features import NUM_FEATURES
 
 
@@ -130,6 +131,57 @@ def test_gradients_flow_to_every_parameter(make_batch: Callable[..., Batch]) -> 
     F.normalize(out, dim=1).sum().backward()
     for name, parameter in model.named_parameters():
         assert parameter.grad is not None and parameter.grad.abs().sum() > 0, name
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+@pytest.mark.parametrize("rows", [5000, 8193])
+def test_weight_grad_equals_one_gemm(threads: int, rows: int) -> None:
+    """Split per thread (with a remainder when ``rows`` does not divide) or not, it is ``grad^T @ inputs``."""
+    generator = torch.Generator().manual_seed(rows)
+    grad = torch.randn(rows, 16, generator=generator, dtype=torch.float64)
+    inputs = torch.randn(rows, 9, generator=generator, dtype=torch.float64)
+    with torch_threads(threads):
+        ours = weight_grad(grad, inputs)
+    torch.testing.assert_close(ours, grad.t() @ inputs)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_gradients_match_literal_equations(threads: int) -> None:
+    """Every parameter's gradient equals autograd's through the paper's equations, on a batch large enough for
+    the per-thread weight gradient (float64, so the comparison is tight)."""
+    generator = torch.Generator().manual_seed(threads)
+    vector_polyline = torch.sort(torch.randint(0, 600, (6000,), generator=generator)).values
+    vectors = torch.randn(6000, NUM_FEATURES, generator=generator, dtype=torch.float64)
+    torch.manual_seed(0)
+    model = PolylineSubgraph(NUM_FEATURES, hidden=16).double()
+    weights = torch.randn(600, 16, generator=generator, dtype=torch.float64)
+    with torch_threads(threads):
+        (model(vectors, vector_polyline, 600) * weights).sum().backward()
+    ours = {name: parameter.grad.clone() for name, parameter in model.named_parameters() if parameter.grad is not None}
+    model.zero_grad()
+    (reference_subgraph(model, vectors, vector_polyline) * weights).sum().backward()
+    for name, parameter in model.named_parameters():
+        torch.testing.assert_close(ours[name], parameter.grad, msg=name)
+
+
+def test_bfloat16_autocast_gradients_reach_float32_parameters(make_batch: Callable[..., Batch]) -> None:
+    """Under autocast the layers run in bfloat16 and their float32 parameters get float32 gradients close to
+    those of a float32 run."""
+    torch.manual_seed(0)
+    batch = make_batch(6)
+    model = PolylineSubgraph(NUM_FEATURES, hidden=16)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(batch.vectors, batch.vector_polyline, batch.num_polylines)
+    assert out.dtype == torch.bfloat16
+    out.float().sum().backward()
+    reference = PolylineSubgraph(NUM_FEATURES, hidden=16)
+    reference.load_state_dict(model.state_dict())
+    reference(batch.vectors, batch.vector_polyline, batch.num_polylines).sum().backward()
+    # bfloat16 rounding moves some max-pool winners, so the gradients agree in direction, not element by element.
+    for (name, parameter), expected in zip(model.named_parameters(), reference.parameters(), strict=True):
+        assert parameter.grad is not None and parameter.grad.dtype == torch.float32, name
+        assert expected.grad is not None
+        assert F.cosine_similarity(parameter.grad.flatten(), expected.grad.flatten(), dim=0) > 0.9, name
 
 
 def test_rejects_zero_layers() -> None:

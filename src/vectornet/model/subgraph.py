@@ -13,9 +13,15 @@ Two exact identities keep this cheap, with the parameters laid out exactly as th
   polyline and the first half pools to ``g``). The polyline feature is therefore ``[g; g]``, which carries no more
   information than ``g``: we return ``g`` (``hidden`` wide). L2-normalising ``[g; g]`` gives ``[ĝ; ĝ] / √2`` and any
   linear map of it is a linear map of ``ĝ``, so the global graph sees the same function class at half the width.
+
+Training also computes each layer's weight gradient ``∂z^T h`` itself (:func:`weight_grad`): for these shapes (a
+reduction over every vector into a ``hidden × width`` matrix) MKL runs one GEMM at 70 GFLOP/s on two threads where a
+batched GEMM over one slice of the vectors per thread runs at 100.
 """
 
 from __future__ import annotations
+
+from typing import Final
 
 import torch
 import torch.nn.functional as F
@@ -26,6 +32,9 @@ from torch.utils import flop_counter
 if torch.ops.aten.addmm_ not in flop_counter.flop_registry:
     _count_addmm = flop_counter.flop_registry[torch.ops.aten.addmm]
     flop_counter.register_flop_formula(torch.ops.aten.addmm_, get_raw=True)(_count_addmm)
+
+# Below this many vectors the weight gradient is one GEMM: per-thread slices would be too small to pay.
+_SPLIT_MIN_ROWS: Final = 4096
 
 
 def _scatter_max(nodes: torch.Tensor, index: torch.Tensor, num_polylines: int) -> torch.Tensor:
@@ -81,6 +90,81 @@ class _ReluMaxPool(torch.autograd.Function):
         return torch.ops.aten.threshold_backward(total, out, 0.0), None, None, None
 
 
+def weight_grad(grad: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+    """``grad^T @ inputs`` for ``[V, out]`` and ``[V, in]``, the reduction over ``V`` split over the intra-op threads.
+
+    One slice of the vectors per thread in a batched GEMM, then a sum of the per-thread ``[out, in]`` products: a
+    single GEMM with a long reduction and a small output does not keep two threads busy. On one thread, or for
+    fewer than :data:`_SPLIT_MIN_ROWS` vectors, it is the plain GEMM.
+    """
+    threads, rows = torch.get_num_threads(), grad.shape[0]
+    if threads < 2 or rows < _SPLIT_MIN_ROWS:
+        return grad.t().mm(inputs)
+    per_thread = rows // threads
+    split = per_thread * threads
+    parts = torch.bmm(
+        grad[:split].view(threads, per_thread, -1).transpose(1, 2), inputs[:split].view(threads, per_thread, -1)
+    )
+    total = parts.sum(0)
+    return total.addmm_(grad[split:].t(), inputs[split:]) if split < rows else total
+
+
+class _ProjectNodes(torch.autograd.Function):
+    """``z = h W^T + base``, ``base`` a row per polyline gathered by ``vector_polyline`` (or the bias, broadcast).
+
+    Its backward is autograd's but for the weight gradient, which goes through :func:`weight_grad`. Every operand
+    is taken in ``base``'s dtype, which is autocast's (bfloat16) under autocast, as ``nn.Linear`` would run it.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx, h: torch.Tensor, weight: torch.Tensor, base: torch.Tensor,
+        vector_polyline: torch.Tensor | None,
+    ) -> torch.Tensor:
+        h, weight = h.to(base.dtype), weight.to(base.dtype)
+        ctx.save_for_backward(h, weight)
+        # The index is an input that needs no gradient, so it may live on ctx (save_for_backward takes no None).
+        ctx.vector_polyline = vector_polyline  # type: ignore[attr-defined]
+        ctx.num_base_rows = base.shape[0]  # type: ignore[attr-defined]
+        if vector_polyline is None:
+            return torch.addmm(base, h, weight.t())
+        # The GEMM accumulates into the gathered rows in place: a separate add would be one more pass over
+        # [V, hidden], and an out-of-place addmm one more copy.
+        return base.index_select(0, vector_polyline).addmm_(h, weight.t())
+
+    @staticmethod
+    def backward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor
+    ) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor, None]:
+        h, weight = ctx.saved_tensors  # type: ignore[attr-defined]
+        vector_polyline: torch.Tensor | None = ctx.vector_polyline  # type: ignore[attr-defined]
+        grad_h = grad.mm(weight) if ctx.needs_input_grad[0] else None  # type: ignore[attr-defined]
+        if vector_polyline is None:
+            grad_base = grad.sum(0)
+        else:
+            rows: int = ctx.num_base_rows  # type: ignore[attr-defined]
+            grad_base = grad.new_zeros(rows, grad.shape[1]).index_add_(0, vector_polyline, grad)
+        return grad_h, weight_grad(grad, h), grad_base, None
+
+
+def project_nodes(
+    h: torch.Tensor, weight: torch.Tensor, base: torch.Tensor, vector_polyline: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``h W^T + base[vector_polyline]`` (``+ base`` when ``vector_polyline`` is None, ``base`` then the bias).
+
+    Under autograd through :class:`_ProjectNodes`; without it (inference, export) plain ops.
+    """
+    if torch.is_autocast_enabled(h.device.type):
+        base = base.to(torch.get_autocast_dtype(h.device.type))
+    if torch.is_grad_enabled() and (h.requires_grad or weight.requires_grad or base.requires_grad):
+        z: torch.Tensor = _ProjectNodes.apply(h, weight, base, vector_polyline)  # type: ignore[no-untyped-call]
+        return z
+    h, weight = h.to(base.dtype), weight.to(base.dtype)
+    if vector_polyline is None:
+        return torch.addmm(base, h, weight.t())
+    return base.index_select(0, vector_polyline).addmm_(h, weight.t())
+
+
 def relu_max_pool(
     x: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int, index: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -124,14 +208,10 @@ class SubgraphLayer(nn.Module):
         """
         weight, bias = self.linear.weight, self.linear.bias
         if pooled is None:
-            z = self.linear(h)
+            z = project_nodes(h, weight, bias)
         else:
             per_polyline = torch.addmm(bias, pooled, weight[:, self.node_width :].t())
-            # The GEMM accumulates into the gathered polyline half in place: a separate add would be one more
-            # pass over [V, hidden], and an out-of-place addmm one more copy. Autocast leaves in-place ops alone,
-            # so the operands take the polyline half's dtype (bfloat16 under autocast, else a no-op).
-            z = per_polyline.index_select(0, vector_polyline)
-            z.addmm_(h.to(z.dtype), weight[:, : self.node_width].t().to(z.dtype))
+            z = project_nodes(h, weight[:, : self.node_width], per_polyline, vector_polyline)
         # The in-place ReLU is safe: layer_norm saves its input and statistics for backward, not its output.
         normed = F.layer_norm(z, self.norm.normalized_shape, self.norm.weight, self.norm.bias, self.norm.eps)
         return relu_max_pool(normed, vector_polyline, num_polylines, index)
