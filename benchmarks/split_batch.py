@@ -6,6 +6,8 @@ measures, in one run on the same model and batch as ``benchmarks/model_speed.py`
 two halves and running one half per core does better:
 
 - ``intra_op_N``: one process, one step over the whole batch on N intra-op threads (model_speed's figure);
+- ``intra_op_2_one_gemm``: the same on 2 threads, but each subgraph layer's weight gradient as one GEMM instead of
+  one slice of the vectors per thread (``vectornet.model.subgraph.weight_grad``), to measure what that split gives;
 - ``python_threads``: one process with one intra-op thread, two Python threads each running the forward and
   backward of half the batch into the shared gradients, then one Adam step (the GIL is released inside ops only);
 - ``ddp``: two processes of one thread each (``torch.distributed``, gloo), half the batch each, gradients
@@ -29,6 +31,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
+from unittest import mock
 
 import torch
 import torch.distributed as dist
@@ -40,7 +43,7 @@ from vectornet.cpu import cpu_name, retain_freed_memory
 from vectornet.data.paper_scene import paper_average_sample
 from vectornet.data.sample import Batch, collate
 from vectornet.losses import vectornet_loss
-from vectornet.model import VectorNet
+from vectornet.model import VectorNet, subgraph
 
 GOAL: Final = 1080.0
 
@@ -117,6 +120,10 @@ def one_round(args: argparse.Namespace, batch: Batch, parts: list[Batch]) -> dic
         seconds = median_seconds(train_step(fresh_model(), batch, torch.Generator().manual_seed(0)), args.repeats,
                                  args.inner, args.warmup)
         figures[f"intra_op_{threads}"] = args.batch / seconds
+    with mock.patch.object(subgraph, "_SPLIT_MIN_ROWS", sys.maxsize):
+        seconds = median_seconds(train_step(fresh_model(), batch, torch.Generator().manual_seed(0)), args.repeats,
+                                 args.inner, args.warmup)
+    figures["intra_op_2_one_gemm"] = args.batch / seconds
     torch.set_num_threads(1)
     figures["python_threads"] = args.batch / median_seconds(python_threads_step(fresh_model(), parts), args.repeats,
                                                             args.inner, args.warmup)
@@ -148,6 +155,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def markdown(result: dict[str, Any]) -> str:
     figures, ratios, setup = result["train_targets_per_s"], result["vs_intra_op_2"], result["setup"]
     labels = {"intra_op_1": "one process, 1 intra-op thread", "intra_op_2": "one process, 2 intra-op threads",
+              "intra_op_2_one_gemm": "the same, each layer's weight gradient as one GEMM (before 2026-12-21)",
               "python_threads": "one process, 2 Python threads x half the batch, 1 intra-op thread",
               "ddp": "2 processes (DDP, gloo) x half the batch, 1 thread each"}
     rows = "\n".join(

@@ -14,9 +14,9 @@ Two exact identities keep this cheap, with the parameters laid out exactly as th
   information than ``g``: we return ``g`` (``hidden`` wide). L2-normalising ``[g; g]`` gives ``[ĝ; ĝ] / √2`` and any
   linear map of it is a linear map of ``ĝ``, so the global graph sees the same function class at half the width.
 
-Training also computes each layer's weight gradient ``∂z^T h`` itself (:func:`weight_grad`): for these shapes (a
-reduction over every vector into a ``hidden × width`` matrix) MKL runs one GEMM at 70 GFLOP/s on two threads where a
-batched GEMM over one slice of the vectors per thread runs at 100.
+Training also computes each layer's weight gradient ``∂z^T h`` itself (:func:`weight_grad`): for this shape (a
+reduction over every vector into a ``hidden × width`` matrix) one GEMM does not keep two threads busy, and a
+batched GEMM over one slice of the vectors per thread does (``benchmarks/results/split_batch.md``).
 """
 
 from __future__ import annotations
