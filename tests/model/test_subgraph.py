@@ -145,6 +145,16 @@ def test_weight_grad_equals_one_gemm(threads: int, rows: int) -> None:
     torch.testing.assert_close(ours, grad.t() @ inputs)
 
 
+def test_weight_grad_is_one_gemm_off_the_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_bmm(*args: object) -> None:
+        raise AssertionError("split off the CPU")
+
+    monkeypatch.setattr(torch, "bmm", no_bmm)
+    grad, inputs = torch.empty(8193, 16, device="meta"), torch.empty(8193, 9, device="meta")
+    with torch_threads(2):
+        assert weight_grad(grad, inputs).shape == (16, 9)
+
+
 @pytest.mark.parametrize("threads", [1, 2])
 def test_gradients_match_literal_equations(threads: int) -> None:
     """Every parameter's gradient equals autograd's through the paper's equations, on a batch large enough for

@@ -95,10 +95,11 @@ def weight_grad(grad: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
 
     One slice of the vectors per thread in a batched GEMM, then a sum of the per-thread ``[out, in]`` products: a
     single GEMM with a long reduction and a small output does not keep two threads busy. On one thread, or for
-    fewer than :data:`_SPLIT_MIN_ROWS` vectors, it is the plain GEMM.
+    fewer than :data:`_SPLIT_MIN_ROWS` vectors, or off the CPU (a GPU's GEMM has no such limit), it is the plain
+    GEMM.
     """
     threads, rows = torch.get_num_threads(), grad.shape[0]
-    if threads < 2 or rows < _SPLIT_MIN_ROWS:
+    if grad.device.type != "cpu" or threads < 2 or rows < _SPLIT_MIN_ROWS:
         return grad.t().mm(inputs)
     per_thread = rows // threads
     split = per_thread * threads
