@@ -110,6 +110,16 @@ def weight_grad(grad: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
     return total.addmm_(grad[split:].t(), inputs[split:]) if split < rows else total
 
 
+def _project(
+    h: torch.Tensor, weight: torch.Tensor, base: torch.Tensor, vector_polyline: torch.Tensor | None
+) -> torch.Tensor:
+    if vector_polyline is None:
+        return torch.addmm(base, h, weight.t())
+    # The GEMM accumulates into the gathered rows in place: a separate add would be one more pass over
+    # [V, hidden], and an out-of-place addmm one more copy.
+    return base.index_select(0, vector_polyline).addmm_(h, weight.t())
+
+
 class _ProjectNodes(torch.autograd.Function):
     """``z = h W^T + base``, ``base`` a row per polyline gathered by ``vector_polyline`` (or the bias, broadcast).
 
@@ -127,11 +137,7 @@ class _ProjectNodes(torch.autograd.Function):
         # The index is an input that needs no gradient, so it may live on ctx (save_for_backward takes no None).
         ctx.vector_polyline = vector_polyline  # type: ignore[attr-defined]
         ctx.num_base_rows = base.shape[0]  # type: ignore[attr-defined]
-        if vector_polyline is None:
-            return torch.addmm(base, h, weight.t())
-        # The GEMM accumulates into the gathered rows in place: a separate add would be one more pass over
-        # [V, hidden], and an out-of-place addmm one more copy.
-        return base.index_select(0, vector_polyline).addmm_(h, weight.t())
+        return _project(h, weight, base, vector_polyline)
 
     @staticmethod
     def backward(  # type: ignore[override]
@@ -160,10 +166,7 @@ def project_nodes(
     if torch.is_grad_enabled() and (h.requires_grad or weight.requires_grad or base.requires_grad):
         z: torch.Tensor = _ProjectNodes.apply(h, weight, base, vector_polyline)  # type: ignore[no-untyped-call]
         return z
-    h, weight = h.to(base.dtype), weight.to(base.dtype)
-    if vector_polyline is None:
-        return torch.addmm(base, h, weight.t())
-    return base.index_select(0, vector_polyline).addmm_(h, weight.t())
+    return _project(h.to(base.dtype), weight.to(base.dtype), base, vector_polyline)
 
 
 def relu_max_pool(
