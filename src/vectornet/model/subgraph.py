@@ -123,8 +123,7 @@ def _project(
 class _ProjectNodes(torch.autograd.Function):
     """``z = h W^T + base``, ``base`` a row per polyline gathered by ``vector_polyline`` (or the bias, broadcast).
 
-    Its backward is autograd's but for the weight gradient, which goes through :func:`weight_grad`. Every operand
-    is taken in ``base``'s dtype, which is autocast's (bfloat16) under autocast, as ``nn.Linear`` would run it.
+    Its backward is autograd's but for the weight gradient, which goes through :func:`weight_grad`.
     """
 
     @staticmethod
@@ -132,7 +131,6 @@ class _ProjectNodes(torch.autograd.Function):
         ctx: torch.autograd.function.FunctionCtx, h: torch.Tensor, weight: torch.Tensor, base: torch.Tensor,
         vector_polyline: torch.Tensor | None,
     ) -> torch.Tensor:
-        h, weight = h.to(base.dtype), weight.to(base.dtype)
         ctx.save_for_backward(h, weight)
         # The index is an input that needs no gradient, so it may live on ctx (save_for_backward takes no None).
         ctx.vector_polyline = vector_polyline  # type: ignore[attr-defined]
@@ -159,14 +157,16 @@ def project_nodes(
 ) -> torch.Tensor:
     """``h W^T + base[vector_polyline]`` (``+ base`` when ``vector_polyline`` is None, ``base`` then the bias).
 
-    Under autograd through :class:`_ProjectNodes`; without it (inference, export) plain ops.
+    Every operand is taken in autocast's dtype under autocast (bfloat16), as ``nn.Linear`` would run it, else in
+    ``base``'s. Under autograd through :class:`_ProjectNodes`; without it (inference, export) plain ops.
     """
     if torch.is_autocast_enabled(h.device.type):
         base = base.to(torch.get_autocast_dtype(h.device.type))
+    h, weight = h.to(base.dtype), weight.to(base.dtype)
     if torch.is_grad_enabled() and (h.requires_grad or weight.requires_grad or base.requires_grad):
         z: torch.Tensor = _ProjectNodes.apply(h, weight, base, vector_polyline)  # type: ignore[no-untyped-call]
         return z
-    return _project(h.to(base.dtype), weight.to(base.dtype), base, vector_polyline)
+    return _project(h, weight, base, vector_polyline)
 
 
 def relu_max_pool(
