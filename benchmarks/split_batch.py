@@ -114,16 +114,14 @@ def ddp_seconds(args: argparse.Namespace) -> float:
 
 def one_round(args: argparse.Namespace, batch: Batch, parts: list[Batch]) -> dict[str, float]:
     """Training targets/s of every way, each on a fresh model of the same seed."""
-    figures: dict[str, float] = {}
-    for threads in (1, 2):
+    def intra_op(threads: int) -> float:
         torch.set_num_threads(threads)
-        seconds = median_seconds(train_step(fresh_model(), batch, torch.Generator().manual_seed(0)), args.repeats,
-                                 args.inner, args.warmup)
-        figures[f"intra_op_{threads}"] = args.batch / seconds
+        return args.batch / median_seconds(train_step(fresh_model(), batch, torch.Generator().manual_seed(0)),
+                                           args.repeats, args.inner, args.warmup)
+
+    figures = {f"intra_op_{threads}": intra_op(threads) for threads in (1, 2)}
     with mock.patch.object(subgraph, "_SPLIT_MIN_ROWS", sys.maxsize):
-        seconds = median_seconds(train_step(fresh_model(), batch, torch.Generator().manual_seed(0)), args.repeats,
-                                 args.inner, args.warmup)
-    figures["intra_op_2_one_gemm"] = args.batch / seconds
+        figures["intra_op_2_one_gemm"] = intra_op(2)
     torch.set_num_threads(1)
     figures["python_threads"] = args.batch / median_seconds(python_threads_step(fresh_model(), parts), args.repeats,
                                                             args.inner, args.warmup)
