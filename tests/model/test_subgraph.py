@@ -6,6 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from vectornet import kernels
 from vectornet.cpu import torch_threads
 from vectornet.data.sample import Batch
 from vectornet.model.subgraph import PolylineSubgraph, relu_max_pool, weight_grad
@@ -192,6 +193,42 @@ def test_bfloat16_autocast_gradients_reach_float32_parameters(make_batch: Callab
         assert parameter.grad is not None and parameter.grad.dtype == torch.float32, name
         assert expected.grad is not None
         assert F.cosine_similarity(parameter.grad.flatten(), expected.grad.flatten(), dim=0) > 0.9, name
+
+
+def subgraph_outputs_and_gradients(
+    model: PolylineSubgraph, vectors: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int,
+    weights: torch.Tensor,
+) -> dict[str, torch.Tensor]:
+    model.zero_grad()
+    out = model(vectors, vector_polyline, num_polylines)
+    (out * weights).sum().backward()
+    grads = {name: parameter.grad.clone() for name, parameter in model.named_parameters() if parameter.grad is not None}
+    return {"out": out.detach(), **grads}
+
+
+@pytest.mark.skipif(not kernels.available(), reason="native kernels not built (no C compiler)")
+@pytest.mark.parametrize(("threads", "hidden"), [(1, 16), (2, 64)])
+def test_native_kernels_match_torch_ops(threads: int, hidden: int) -> None:
+    """The layers on the native kernels give the torch ops' polyline features and every parameter's gradient
+    (float32 rounding apart), also for vectors not grouped by polyline, which they sort."""
+    generator = torch.Generator().manual_seed(hidden)
+    vector_polyline = torch.sort(torch.randint(0, 700, (7000,), generator=generator)).values
+    vectors = torch.randn(7000, NUM_FEATURES, generator=generator)
+    weights = torch.randn(701, hidden, generator=generator)  # polyline 700 has no vectors
+    torch.manual_seed(0)
+    model = PolylineSubgraph(NUM_FEATURES, hidden=hidden)
+    shuffle = torch.randperm(7000, generator=generator)
+    with torch_threads(threads):
+        native = subgraph_outputs_and_gradients(model, vectors, vector_polyline, 701, weights)
+        shuffled = subgraph_outputs_and_gradients(model, vectors[shuffle], vector_polyline[shuffle], 701, weights)
+        with kernels.disabled():
+            expected = subgraph_outputs_and_gradients(model, vectors, vector_polyline, 701, weights)
+    assert native.keys() == expected.keys() == shuffled.keys()
+    for name, value in expected.items():
+        scale = value.abs().max().item()
+        torch.testing.assert_close(native[name], value, rtol=1e-4, atol=1e-5 * scale, msg=name)
+        torch.testing.assert_close(shuffled[name], value, rtol=1e-4, atol=1e-5 * scale, msg=name)
+    assert (native["out"][700] == 0).all()
 
 
 def test_rejects_zero_layers() -> None:

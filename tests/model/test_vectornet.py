@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from collections.abc import Callable
 from pathlib import Path
@@ -7,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from vectornet import kernels
 from vectornet.data.paper_scene import AGENT_POLYLINES, AGENT_VECTORS, MAP_POLYLINES, MAP_VECTORS, paper_average_sample
 from vectornet.data.sample import Batch, collate
 from vectornet.losses import vectornet_loss
@@ -237,3 +239,29 @@ def test_coord_scale_is_a_reparametrisation_of_the_first_layer(make_batch: Calla
     torch.testing.assert_close(got.attention, expected.attention, rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="coord_scale_m"):
         ModelConfig(coord_scale_m=0.0)
+
+
+@pytest.mark.skipif(not kernels.available(), reason="native kernels not built (no C compiler)")
+def test_native_kernels_give_the_torch_ops_loss_and_gradients() -> None:
+    """The whole training step (node completion on) on the native kernels: same loss and gradients as torch ops.
+
+    Consecutive vectors of a lane are nearly equal, so float32 rounding can move a max-pool's winner to its
+    neighbour and a few first-layer gradient terms with it: the bound is 1e-3 of each gradient's largest entry
+    (a wrong kernel is off by the order of the entries themselves).
+    """
+    batch = collate([paper_average_sample(seed=i) for i in range(8)])
+    torch.manual_seed(0)
+    model = VectorNet(ModelConfig(node_completion=True)).train()
+    results = []
+    for native in (True, False):
+        model.zero_grad()
+        mask = model.sample_node_mask(batch, torch.Generator().manual_seed(0))
+        with contextlib.nullcontext() if native else kernels.disabled():
+            loss = vectornet_loss(model(batch, mask), batch).total
+            loss.backward()
+        results.append((loss.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
+    (loss_native, grads_native), (loss_torch, grads_torch) = results
+    torch.testing.assert_close(loss_native, loss_torch, rtol=1e-5, atol=0)
+    assert grads_native.keys() == grads_torch.keys()
+    for name, grad in grads_torch.items():
+        torch.testing.assert_close(grads_native[name], grad, rtol=1e-3, atol=1e-3 * grad.abs().max().item(), msg=name)

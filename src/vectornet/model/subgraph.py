@@ -17,6 +17,12 @@ Two exact identities keep this cheap, with the parameters laid out exactly as th
 Training also computes each layer's weight gradient ``∂z^T h`` itself (:func:`weight_grad`): for this shape (a
 reduction over every vector into a ``hidden × width`` matrix) one GEMM does not keep two threads busy, and a
 batched GEMM over one slice of the vectors per thread does (``benchmarks/results/split_batch.md``).
+
+On the CPU in float32, each layer's LayerNorm -> ReLU -> max-pool runs through the native kernels of
+:mod:`vectornet.kernels` (one pass over the nodes forward, one backward, instead of about a dozen torch ops),
+and the last layer does not write its node features, which nothing reads. Elsewhere (a GPU, bfloat16 autocast,
+export, ``torch.compile``) or without a C compiler the same layer runs as torch ops, to float32 rounding the
+same numbers.
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.utils import flop_counter
+
+from vectornet import kernels
 
 # torch's FLOP counter (the benchmarks' FLOP figures) knows addmm but not its in-place form, which the layers use.
 if torch.ops.aten.addmm_ not in flop_counter.flop_registry:
@@ -169,6 +177,68 @@ def project_nodes(
     return _project(h, weight, base, vector_polyline)
 
 
+def polyline_offsets(vector_polyline: torch.Tensor, num_polylines: int) -> torch.Tensor:
+    """``[num_polylines + 1]`` row offsets: polyline ``p`` owns rows ``offsets[p]:offsets[p + 1]``.
+
+    Requires ``vector_polyline`` non-decreasing (every :class:`~vectornet.data.sample.Batch` is).
+    """
+    offsets = vector_polyline.new_zeros(num_polylines + 1)
+    torch.cumsum(torch.bincount(vector_polyline, minlength=num_polylines), 0, out=offsets[1:])
+    return offsets
+
+
+def _native(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether layers of ``weight.shape[0]`` features on ``x`` run on :mod:`vectornet.kernels` (else torch ops).
+
+    They do in eager float32 on the CPU, not under autocast, tracing, ``torch.compile`` or export.
+    """
+    return (
+        all(t.device.type == "cpu" and t.dtype == torch.float32 and type(t) in (torch.Tensor, nn.Parameter)
+            for t in (x, weight))
+        and not torch.is_autocast_enabled("cpu") and not torch.jit.is_tracing()  # type: ignore[attr-defined,no-untyped-call]
+        and not torch.compiler.is_compiling() and not torch.compiler.is_exporting()
+        and not torch.onnx.is_in_onnx_export() and kernels.available(weight.shape[0])
+    )
+
+
+class _NativeLayer(torch.autograd.Function):
+    """A whole layer, ``relu(layer_norm(h W^T + base))`` and its polyline max-pool, on the native kernels.
+
+    ``base`` is ``[P, hidden]``, a row per polyline, or the ``[hidden]`` bias; the kernel adds it as it reads the
+    GEMM's rows, so that no ``[V, hidden]`` gather is written. The kernels' backward gives the pre-LayerNorm
+    gradient together with its per-polyline sums, which are ``base``'s gradient; the GEMMs stay torch's (the
+    weight gradient through :func:`weight_grad`). The normalised rows are written over the GEMM's output, which
+    nothing else holds.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx, h: torch.Tensor, weight: torch.Tensor, base: torch.Tensor,
+        gamma: torch.Tensor, beta: torch.Tensor, offsets: torch.Tensor, eps: float, nodes: bool,
+    ) -> tuple[torch.Tensor | None, torch.Tensor]:
+        z = h.mm(weight.t())
+        out, rstd, pooled = kernels.norm_relu_pool_forward(z, base, offsets, gamma, beta, eps, nodes, save=True)
+        assert rstd is not None
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(h, weight, z, rstd, gamma, beta, pooled, offsets)
+        ctx.per_polyline = base.dim() == 2  # type: ignore[attr-defined]
+        return out, pooled
+
+    @staticmethod
+    def backward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx, grad_out: torch.Tensor | None, grad_pooled: torch.Tensor | None
+    ) -> tuple[torch.Tensor | None, ...]:
+        if grad_out is None and grad_pooled is None:
+            return (None,) * 8
+        h, weight, xhat, rstd, gamma, beta, pooled, offsets = ctx.saved_tensors  # type: ignore[attr-defined]
+        grad_z, grad_rows, grad_gamma, grad_beta = kernels.norm_relu_pool_backward(
+            xhat, rstd, offsets, gamma, beta, pooled, grad_out, grad_pooled
+        )
+        grad_base = grad_rows if ctx.per_polyline else grad_rows.sum(0)  # type: ignore[attr-defined]
+        grad_h = grad_z.mm(weight) if ctx.needs_input_grad[0] else None  # type: ignore[attr-defined]
+        return grad_h, weight_grad(grad_z, h), grad_base, grad_gamma, grad_beta, None, None, None
+
+
 def relu_max_pool(
     x: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int, index: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -204,20 +274,36 @@ class SubgraphLayer(nn.Module):
 
     def forward(
         self, h: torch.Tensor, pooled: torch.Tensor | None, vector_polyline: torch.Tensor, num_polylines: int,
-        index: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        index: torch.Tensor | None = None, offsets: torch.Tensor | None = None, nodes: bool = True,
+    ) -> tuple[torch.Tensor | None, torch.Tensor]:
         """``(node features [V, hidden], pooled features [num_polylines, hidden])`` of this layer.
 
-        ``index`` is ``vector_polyline`` expanded to ``[V, hidden]``, shared by the layers of a subgraph.
+        ``index`` is ``vector_polyline`` expanded to ``[V, hidden]`` and ``offsets`` its
+        :func:`polyline_offsets`, both shared by the layers of a subgraph; given ``offsets``, the layer runs on
+        the native kernels (see :func:`_native`). Without ``nodes`` the node features may be None (the last
+        layer's, which only its pool is read of).
         """
         weight, bias = self.linear.weight, self.linear.bias
+        base: torch.Tensor
         if pooled is None:
-            z = project_nodes(h, weight, bias)
+            node_weight, base, rows = weight, bias, None
         else:
-            per_polyline = torch.addmm(bias, pooled, weight[:, self.node_width :].t())
-            z = project_nodes(h, weight[:, : self.node_width], per_polyline, vector_polyline)
+            node_weight = weight[:, : self.node_width]
+            base, rows = torch.addmm(bias, pooled, weight[:, self.node_width :].t()), vector_polyline
+        norm = self.norm
+        if offsets is not None:
+            if torch.is_grad_enabled() and any(t.requires_grad for t in (h, weight, base, norm.weight, norm.bias)):
+                out, pooled_out = _NativeLayer.apply(  # type: ignore[no-untyped-call]
+                    h, node_weight, base, norm.weight, norm.bias, offsets, norm.eps, nodes
+                )
+            else:
+                out, _, pooled_out = kernels.norm_relu_pool_forward(
+                    h.mm(node_weight.t()), base, offsets, norm.weight, norm.bias, norm.eps, nodes, save=False
+                )
+            return out, pooled_out
+        z = project_nodes(h, node_weight, base, rows)
         # The in-place ReLU is safe: layer_norm saves its input and statistics for backward, not its output.
-        normed = F.layer_norm(z, self.norm.normalized_shape, self.norm.weight, self.norm.bias, self.norm.eps)
+        normed = F.layer_norm(z, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
         return relu_max_pool(normed, vector_polyline, num_polylines, index)
 
 
@@ -241,9 +327,20 @@ class PolylineSubgraph(nn.Module):
 
     def forward(self, vectors: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int) -> torch.Tensor:
         """Encode ``[V, in_features]`` vectors into ``[num_polylines, hidden]`` polyline features."""
+        offsets = None
+        if _native(vectors, self.layers[0].linear.weight):  # type: ignore[union-attr,arg-type]
+            # The kernels take each polyline's vectors as one run of rows (as every Batch has them); the polyline
+            # features do not depend on the vectors' order.
+            if vector_polyline.shape[0] > 1 and not bool((vector_polyline[1:] >= vector_polyline[:-1]).all()):
+                order = torch.argsort(vector_polyline, stable=True)
+                vectors, vector_polyline = vectors[order], vector_polyline[order]
+            offsets = polyline_offsets(vector_polyline, num_polylines)
         index = vector_polyline.unsqueeze(1).expand(-1, self.hidden)
-        h, pooled = self.layers[0](vectors, None, vector_polyline, num_polylines, index)
-        for layer in self.layers[1:]:
-            h, pooled = layer(h, pooled, vector_polyline, num_polylines, index)
-        polylines: torch.Tensor = pooled
-        return polylines
+        last = len(self.layers) - 1
+        h: torch.Tensor | None = vectors
+        pooled: torch.Tensor | None = None
+        for i, layer in enumerate(self.layers):
+            assert h is not None  # only the last layer may skip its node features
+            h, pooled = layer(h, pooled, vector_polyline, num_polylines, index, offsets, nodes=i < last)
+        assert pooled is not None
+        return pooled

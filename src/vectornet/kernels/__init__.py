@@ -1,0 +1,226 @@
+"""Native CPU kernels: the subgraph layer's LayerNorm -> ReLU -> max-pool, forward and backward, in one pass each.
+
+Done with torch ops, that part of a layer is about a dozen passes over the ``[V, 64]`` node features (the
+normalisation and its backward, the ReLU and its mask, the scatter max-pool, the gathers and the comparison that
+route the pooled gradient back): memory-bound work that took more time than the layer's GEMMs
+(``benchmarks/results/model_speed.md``). ``subgraph.c`` does it in one pass over the rows forward and one
+backward, parallel over polylines on torch's intra-op threads.
+
+The C file is compiled on first use with the system's C compiler (``$CC``, else ``cc``) for this CPU and OpenMP,
+and cached under ``$VECTORNET_CACHE_DIR`` (default ``~/.cache/vectornet``), keyed by the source, the compiler,
+its flags and the CPU's features; it takes about a second. Without a compiler, off Linux, or with
+``VECTORNET_KERNELS=0``, :func:`available` is False and the model runs the same layers with torch ops (one
+warning says why). The results agree with the torch ops to float32 rounding (``tests/kernels``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Final
+
+import torch
+
+SOURCE: Final = Path(__file__).with_name("subgraph.c")
+# -ffp-contract=off: the backward recomputes the forward's activations and compares them bit for bit with the
+# pooled maxima (subgraph.c); -fno-math-errno lets sqrtf be one instruction.
+_FLAGS: Final = ("-O3", "-ffp-contract=off", "-fno-math-errno", "-fopenmp", "-shared", "-fPIC")
+_NATIVE_ARCH: Final = {"x86_64": "-march=native", "AMD64": "-march=native", "aarch64": "-mcpu=native"}
+ENV_SWITCH: Final = "VECTORNET_KERNELS"
+ENV_CACHE: Final = "VECTORNET_CACHE_DIR"
+
+_enabled = True
+
+
+class _Library(ctypes.CDLL):
+    max_features: int
+
+
+def _cache_dir() -> Path:
+    if os.environ.get(ENV_CACHE):
+        return Path(os.environ[ENV_CACHE])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vectornet"
+
+
+def _cpu_features() -> str:
+    """The CPU's feature flags: a library built with ``-march=native`` runs only where they all exist."""
+    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as f:
+        for line in f:
+            if line.startswith(("flags", "Features")):
+                return line.split(":", 1)[1].strip()
+    return platform.processor()
+
+
+def _build(compiler: str, flags: list[str], target: Path) -> None:
+    """Compile :data:`SOURCE` into ``target`` atomically.
+
+    Concurrent processes (DDP ranks) each build their own temporary file and rename it, so none loads a
+    half-written library.
+    """
+    target.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=target.stem, suffix=".so.tmp", dir=target.parent)
+    os.close(handle)
+    try:
+        subprocess.run([compiler, *flags, "-o", temporary, str(SOURCE), "-lm"], check=True, capture_output=True,
+                       text=True, timeout=300)
+        os.replace(temporary, target)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(temporary)
+
+
+def _load() -> _Library:
+    """Build (if not cached) and load the library; raises OSError or CalledProcessError with the reason."""
+    if not sys.platform.startswith("linux"):
+        raise OSError(f"native kernels are built on Linux only (this is {sys.platform})")
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        raise OSError("no C compiler (set $CC, or install gcc)")
+    flags = [*_FLAGS, *filter(None, [_NATIVE_ARCH.get(platform.machine())])]
+    version = subprocess.run([compiler, "--version"], check=True, capture_output=True, text=True).stdout
+    key = hashlib.sha256("\n".join([SOURCE.read_text(), compiler, version, *flags, _cpu_features()]).encode())
+    target = _cache_dir() / f"subgraph-{key.hexdigest()[:20]}.so"
+    if not target.exists():
+        _build(compiler, flags, target)
+    # torch is imported, so its OpenMP runtime is loaded: the library's libgomp resolves to that one, and the
+    # kernels run on the same thread pool as torch's ops.
+    library = ctypes.CDLL(str(target))
+    pointer, size = ctypes.c_void_p, ctypes.c_int64
+    library.vn_norm_relu_pool_forward.argtypes = [size, size, pointer, pointer, pointer, size, *[pointer] * 5,
+                                                  ctypes.c_float, ctypes.c_int]
+    library.vn_norm_relu_pool_forward.restype = None
+    library.vn_norm_relu_pool_backward.argtypes = [size, size, *[pointer] * 11, ctypes.c_int]
+    library.vn_norm_relu_pool_backward.restype = None
+    library.vn_max_features.restype = ctypes.c_int
+    loaded: _Library = library  # type: ignore[assignment]
+    loaded.max_features = library.vn_max_features()
+    return loaded
+
+
+@functools.cache
+def _library() -> _Library | None:
+    if os.environ.get(ENV_SWITCH, "1") == "0":
+        return None
+    try:
+        return _load()
+    except (OSError, subprocess.SubprocessError) as error:
+        detail = error.stderr.strip() if isinstance(error, subprocess.CalledProcessError) and error.stderr else ""
+        warnings.warn(f"vectornet: native CPU kernels unavailable, using torch ops (slower): {error} {detail}",
+                      RuntimeWarning, stacklevel=3)
+        return None
+
+
+def available(features: int = 64) -> bool:
+    """Whether the native kernels are loaded (and not switched off by :func:`disabled`) for rows of ``features``.
+
+    They take at most 1,024 features.
+    """
+    library = _library() if _enabled else None
+    return library is not None and 0 < features <= library.max_features
+
+
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Run the block with torch ops only (to compare the two, or to time them side by side)."""
+    global _enabled
+    before, _enabled = _enabled, False
+    try:
+        yield
+    finally:
+        _enabled = before
+
+
+def _pointer(tensor: torch.Tensor | None) -> int | None:
+    return None if tensor is None else tensor.data_ptr()
+
+
+def _threads(rows: int) -> int:
+    # A batch-1 scene (about 800 rows) is done before a second thread would have started.
+    return 1 if rows < 4096 else torch.get_num_threads()
+
+
+def _checked(*tensors: torch.Tensor) -> None:
+    for tensor in tensors:
+        if tensor.dtype != torch.float32 or tensor.device.type != "cpu" or not tensor.is_contiguous():
+            raise ValueError(f"native kernels take contiguous float32 CPU tensors, got {tensor.dtype} on "
+                             f"{tensor.device} (contiguous: {tensor.is_contiguous()})")
+
+
+def _checked_offsets(offsets: torch.Tensor, rows: int) -> None:
+    if offsets.dtype != torch.int64 or offsets.device.type != "cpu" or not offsets.is_contiguous():
+        raise ValueError(f"offsets must be a contiguous int64 CPU tensor, got {offsets.dtype} on {offsets.device}")
+    if offsets.dim() != 1 or offsets.shape[0] < 1 or int(offsets[-1]) != rows:
+        raise ValueError(f"offsets must be [P + 1] and end at the {rows} rows, got shape {list(offsets.shape)}")
+
+
+def norm_relu_pool_forward(
+    z: torch.Tensor, base: torch.Tensor, offsets: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
+    eps: float, nodes: bool, save: bool,
+) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor]:
+    """``(relu(layer_norm(x)), rstd, pooled)`` of ``x = z + base[p]`` for the rows of each polyline ``p``.
+
+    Polyline ``p`` owns rows ``offsets[p]:offsets[p + 1]`` of the ``[V, D]`` ``z``. ``base`` is ``[P, D]`` (a
+    row per polyline) or ``[D]`` (one row for all, a bias). ``pooled`` is ``[P, D]``, each polyline's max of the
+    ReLU output (zeros for an empty polyline). The node output is None unless ``nodes``. With ``save``, ``z`` is
+    overwritten by the normalised rows and ``rstd`` (``[V]``, the reciprocal standard deviations) is returned:
+    what :func:`norm_relu_pool_backward` takes; without it, the node output is written over ``z``.
+    """
+    library = _library()
+    assert library is not None, "native kernels are not available"
+    _checked(z, base, gamma, beta)
+    _checked_offsets(offsets, z.shape[0])
+    rows, features = z.shape
+    if features > library.max_features:
+        raise ValueError(f"native kernels take at most {library.max_features} features, got {features}")
+    polylines = offsets.shape[0] - 1
+    if base.shape not in ((polylines, features), (features,)):
+        raise ValueError(f"base must be [{polylines}, {features}] or [{features}], got {list(base.shape)}")
+    out = (torch.empty_like(z) if save else z) if nodes else None
+    rstd = z.new_empty(rows) if save else None
+    pooled = z.new_empty(polylines, features)
+    library.vn_norm_relu_pool_forward(polylines, features, offsets.data_ptr(), z.data_ptr(), base.data_ptr(),
+                                      features if base.dim() == 2 else 0, _pointer(out), _pointer(rstd),
+                                      pooled.data_ptr(), gamma.data_ptr(), beta.data_ptr(), eps, _threads(rows))
+    return out, rstd, pooled
+
+
+def norm_relu_pool_backward(
+    xhat: torch.Tensor, rstd: torch.Tensor, offsets: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
+    pooled: torch.Tensor, grad_out: torch.Tensor | None, grad_pooled: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(grad_z [V, D], grad_z summed per polyline [P, D], grad_gamma [D], grad_beta [D])``.
+
+    The backward of :func:`norm_relu_pool_forward` (``save=True``), given the gradients of its node output
+    and/or of ``pooled`` (at least one).
+    """
+    library = _library()
+    assert library is not None, "native kernels are not available"
+    if grad_out is None and grad_pooled is None:
+        raise ValueError("norm_relu_pool_backward needs grad_out or grad_pooled")
+    grads = [g.contiguous() for g in (grad_out, grad_pooled) if g is not None]
+    _checked(xhat, rstd, gamma, beta, pooled, *grads)
+    _checked_offsets(offsets, xhat.shape[0])
+    grad_out = None if grad_out is None else grads[0]
+    grad_pooled = None if grad_pooled is None else grads[-1]
+    rows, features = xhat.shape
+    threads = _threads(rows)
+    grad_z = torch.empty_like(xhat)
+    grad_base = torch.empty_like(pooled)
+    partial = xhat.new_empty(threads, 2, features)
+    library.vn_norm_relu_pool_backward(pooled.shape[0], features, offsets.data_ptr(), xhat.data_ptr(),
+                                       rstd.data_ptr(), gamma.data_ptr(), beta.data_ptr(), pooled.data_ptr(),
+                                       _pointer(grad_out), _pointer(grad_pooled), grad_z.data_ptr(),
+                                       grad_base.data_ptr(), partial.data_ptr(), threads)
+    grad_gamma, grad_beta = partial.sum(0)
+    return grad_z, grad_base, grad_gamma, grad_beta

@@ -1,0 +1,174 @@
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from vectornet import kernels
+from vectornet.cpu import torch_threads
+from vectornet.model.subgraph import polyline_offsets
+
+pytestmark = pytest.mark.skipif(shutil.which("cc") is None and not os.environ.get("CC"), reason="no C compiler")
+
+
+def ragged(rows: int, polylines: int, features: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Pre-norm rows, their polyline of each (sorted, some polylines empty) and the offsets."""
+    generator = torch.Generator().manual_seed(seed)
+    vector_polyline = torch.sort(torch.randint(0, polylines, (rows,), generator=generator)).values
+    # Polyline 1 and the last one have no rows.
+    vector_polyline[vector_polyline == 1] = 0
+    vector_polyline[vector_polyline == polylines - 1] = polylines - 2
+    z = torch.randn(rows, features, generator=generator) * 3 + 1
+    return z, vector_polyline, polyline_offsets(vector_polyline, polylines)
+
+
+def reference(
+    x: torch.Tensor, vector_polyline: torch.Tensor, polylines: int, gamma: torch.Tensor, beta: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    out = F.layer_norm(x, (x.shape[1],), gamma, beta, 1e-5).relu()
+    index = vector_polyline.unsqueeze(1).expand_as(out)
+    pooled = out.new_zeros(polylines, out.shape[1]).scatter_reduce(0, index, out, "amax", include_self=False)
+    return out, pooled
+
+
+def norm_parameters(features: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    generator = torch.Generator().manual_seed(seed)
+    return torch.rand(features, generator=generator) + 0.5, torch.randn(features, generator=generator) * 0.3
+
+
+def test_builds_here() -> None:
+    """With a C compiler the kernels build, so the suite checks the native path and not only the fallback."""
+    assert kernels.available()
+    assert kernels.available(1024) and not kernels.available(1025)
+
+
+@pytest.mark.parametrize(("rows", "features", "threads"), [(300, 64, 1), (9000, 64, 2), (9000, 7, 2), (50, 3, 1)])
+@pytest.mark.parametrize("per_polyline", [True, False])
+def test_forward_matches_torch(rows: int, features: int, threads: int, per_polyline: bool) -> None:
+    polylines = 40
+    z, vector_polyline, offsets = ragged(rows, polylines, features, seed=rows + features)
+    gamma, beta = norm_parameters(features, 1)
+    base = torch.randn(polylines, features) if per_polyline else torch.randn(features)
+    x = z + (base[vector_polyline] if per_polyline else base)
+    expected_out, expected_pooled = reference(x, vector_polyline, polylines, gamma, beta)
+    with torch_threads(threads):
+        saved = z.clone()
+        out, rstd, pooled = kernels.norm_relu_pool_forward(saved, base, offsets, gamma, beta, 1e-5, True, True)
+        in_place = z.clone()
+        out_in_place, no_rstd, pooled_again = kernels.norm_relu_pool_forward(
+            in_place, base, offsets, gamma, beta, 1e-5, True, False
+        )
+        no_nodes, _, pooled_only = kernels.norm_relu_pool_forward(z.clone(), base, offsets, gamma, beta, 1e-5,
+                                                                  False, False)
+    assert out is not None and rstd is not None and out_in_place is in_place
+    assert no_rstd is None and no_nodes is None
+    torch.testing.assert_close(out, expected_out)
+    torch.testing.assert_close(pooled, expected_pooled)
+    assert torch.equal(pooled_again, pooled) and torch.equal(pooled_only, pooled) and torch.equal(out_in_place, out)
+    assert (pooled[1] == 0).all() and (pooled[-1] == 0).all()
+    # Saved for backward: the normalised rows (over z) and 1/std.
+    mean, var = x.mean(1, keepdim=True), x.var(1, unbiased=False, keepdim=True)
+    torch.testing.assert_close(saved, (x - mean) / (var + 1e-5).sqrt(), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(rstd, (var.squeeze(1) + 1e-5).rsqrt())
+
+
+@pytest.mark.parametrize(("rows", "features", "threads"), [(300, 64, 1), (9000, 64, 2), (9000, 5, 2)])
+@pytest.mark.parametrize("uses", ["nodes", "pool", "both"])
+def test_backward_matches_autograd(rows: int, features: int, threads: int, uses: str) -> None:
+    polylines = 60
+    z, vector_polyline, offsets = ragged(rows, polylines, features, seed=7)
+    gamma, beta = norm_parameters(features, 2)
+    generator = torch.Generator().manual_seed(3)
+    grad_out = torch.randn(rows, features, generator=generator) if uses != "pool" else None
+    grad_pooled = torch.randn(polylines, features, generator=generator) if uses != "nodes" else None
+
+    x = z.clone().requires_grad_()
+    g, b = gamma.clone().requires_grad_(), beta.clone().requires_grad_()
+    out, pooled = reference(x, vector_polyline, polylines, g, b)
+    terms = [(out * grad_out).sum()] if grad_out is not None else []
+    terms += [(pooled * grad_pooled).sum()] if grad_pooled is not None else []
+    torch.stack(terms).sum().backward()
+    assert x.grad is not None and g.grad is not None and b.grad is not None
+
+    with torch_threads(threads):
+        xhat = z.clone()
+        _, rstd, pooled_native = kernels.norm_relu_pool_forward(xhat, gamma.new_zeros(features), offsets, gamma, beta,
+                                                                1e-5, True, True)
+        assert rstd is not None
+        grad_z, grad_rows, grad_gamma, grad_beta = kernels.norm_relu_pool_backward(
+            xhat, rstd, offsets, gamma, beta, pooled_native, grad_out, grad_pooled
+        )
+    scale = x.grad.abs().max().item()
+    torch.testing.assert_close(grad_z, x.grad, rtol=1e-4, atol=1e-5 * scale)
+    per_polyline = torch.zeros(polylines, features).index_add_(0, vector_polyline, x.grad)
+    torch.testing.assert_close(grad_rows, per_polyline, rtol=1e-4, atol=1e-4 * scale)
+    torch.testing.assert_close(grad_gamma, g.grad, rtol=1e-4, atol=1e-4 * g.grad.abs().max().item())
+    torch.testing.assert_close(grad_beta, b.grad, rtol=1e-4, atol=1e-4 * b.grad.abs().max().item())
+
+
+def test_same_threads_give_bitwise_the_same_gradients() -> None:
+    z, _, offsets = ragged(20000, 500, 64, seed=4)
+    gamma, beta = norm_parameters(64, 5)
+    grad_out = torch.randn(20000, 64)
+    runs = []
+    with torch_threads(2):
+        for _ in range(3):
+            xhat = z.clone()
+            _, rstd, pooled = kernels.norm_relu_pool_forward(xhat, beta, offsets, gamma, beta, 1e-5, True, True)
+            assert rstd is not None
+            runs.append(kernels.norm_relu_pool_backward(xhat, rstd, offsets, gamma, beta, pooled, grad_out, None))
+    for run in runs[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(run, runs[0], strict=True))
+
+
+def test_rejects_what_it_cannot_take() -> None:
+    z, _, offsets = ragged(100, 10, 8, seed=0)
+    gamma, beta = norm_parameters(8, 0)
+    with pytest.raises(ValueError, match="float32"):
+        kernels.norm_relu_pool_forward(z.double(), beta, offsets, gamma, beta, 1e-5, True, True)
+    with pytest.raises(ValueError, match="contiguous"):
+        kernels.norm_relu_pool_forward(z.t().contiguous().t(), beta, offsets, gamma, beta, 1e-5, True, True)
+    with pytest.raises(ValueError, match="end at the 99 rows"):
+        kernels.norm_relu_pool_forward(z[:99].clone(), beta, offsets, gamma, beta, 1e-5, True, True)
+    with pytest.raises(ValueError, match=r"base must be \[10, 8\] or \[8\]"):
+        kernels.norm_relu_pool_forward(z, torch.zeros(3, 8), offsets, gamma, beta, 1e-5, True, True)
+    with pytest.raises(ValueError, match="grad_out or grad_pooled"):
+        kernels.norm_relu_pool_backward(z, z[:, 0].clone(), offsets, gamma, beta, z[:10].clone(), None, None)
+
+
+def test_disabled_switches_to_torch_ops() -> None:
+    assert kernels.available()
+    with kernels.disabled():
+        assert not kernels.available()
+    assert kernels.available()
+
+
+def run_python(code: str, **env: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-W", "always", "-c", code], capture_output=True, text=True, check=True,
+                          env={**os.environ, **env}, timeout=300)
+
+
+def test_builds_once_into_the_cache(tmp_path: Path) -> None:
+    code = "from vectornet import kernels; print(kernels.available())"
+    first = run_python(code, VECTORNET_CACHE_DIR=str(tmp_path))
+    assert first.stdout.strip() == "True"
+    (library,) = tmp_path.glob("subgraph-*.so")
+    built = library.stat().st_mtime_ns
+    assert run_python(code, VECTORNET_CACHE_DIR=str(tmp_path)).stdout.strip() == "True"
+    assert library.stat().st_mtime_ns == built
+    assert list(tmp_path.glob("*.tmp")) == []
+
+
+def test_falls_back_with_one_warning_when_it_cannot_build(tmp_path: Path) -> None:
+    code = "from vectornet import kernels; print(kernels.available(), kernels.available())"
+    failed = run_python(code, VECTORNET_CACHE_DIR=str(tmp_path), CC="/bin/false")
+    assert failed.stdout.strip() == "False False"
+    assert failed.stderr.count("native CPU kernels unavailable, using torch ops") == 1
+    switched_off = run_python(code, VECTORNET_KERNELS="0")
+    assert switched_off.stdout.strip() == "False False" and "unavailable" not in switched_off.stderr
