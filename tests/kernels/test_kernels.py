@@ -48,34 +48,47 @@ def test_builds_here() -> None:
     assert kernels.available(1024) and not kernels.available(1025)
 
 
-@pytest.mark.parametrize(("rows", "features", "threads"), [(300, 64, 1), (9000, 64, 2), (9000, 7, 2), (50, 3, 1)])
+@pytest.mark.parametrize(("rows", "width", "features", "threads"),
+                         [(301, 24, 64, 1), (9003, 64, 64, 2), (9000, 24, 7, 2), (50, 5, 3, 1)])
 @pytest.mark.parametrize("per_polyline", [True, False])
-def test_forward_matches_torch(rows: int, features: int, threads: int, per_polyline: bool) -> None:
+def test_forward_matches_torch(rows: int, width: int, features: int, threads: int, per_polyline: bool) -> None:
+    """The 64-wide GEMM (4 rows at a time, and the rows left over) and any other width."""
     polylines = 40
-    z, vector_polyline, offsets = ragged(rows, polylines, features, seed=rows + features)
+    _, vector_polyline, offsets = ragged(rows, polylines, features, seed=rows + features)
+    generator = torch.Generator().manual_seed(width)
+    h = torch.randn(rows, width, generator=generator)
+    weight = torch.randn(features, width, generator=generator) / width**0.5
     gamma, beta = norm_parameters(features, 1)
     base = torch.randn(polylines, features) if per_polyline else torch.randn(features)
-    x = z + (base[vector_polyline] if per_polyline else base)
+    x = h @ weight.t() + (base[vector_polyline] if per_polyline else base)
     expected_out, expected_pooled = reference(x, vector_polyline, polylines, gamma, beta)
     with torch_threads(threads):
-        saved = z.clone()
-        out, rstd, pooled = kernels.norm_relu_pool_forward(saved, base, offsets, gamma, beta, 1e-5, True, True)
-        in_place = z.clone()
-        out_in_place, no_rstd, pooled_again = kernels.norm_relu_pool_forward(
-            in_place, base, offsets, gamma, beta, 1e-5, True, False
-        )
-        no_nodes, _, pooled_only = kernels.norm_relu_pool_forward(z.clone(), base, offsets, gamma, beta, 1e-5,
-                                                                  False, False)
-    assert out is not None and rstd is not None and out_in_place is in_place
-    assert no_rstd is None and no_nodes is None
-    torch.testing.assert_close(out, expected_out)
-    torch.testing.assert_close(pooled, expected_pooled)
-    assert torch.equal(pooled_again, pooled) and torch.equal(pooled_only, pooled) and torch.equal(out_in_place, out)
+        out, xhat, rstd, pooled = kernels.layer_forward(h, weight, base, offsets, gamma, beta, 1e-5, True, True)
+        plain, no_xhat, no_rstd, pooled_again = kernels.layer_forward(h, weight, base, offsets, gamma, beta, 1e-5,
+                                                                      True, False)
+        no_nodes, _, _, pooled_only = kernels.layer_forward(h, weight, base, offsets, gamma, beta, 1e-5, False,
+                                                            False)
+    assert out is not None and plain is not None and xhat is not None and rstd is not None
+    assert no_xhat is None and no_rstd is None and no_nodes is None
+    torch.testing.assert_close(out, expected_out, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(pooled, expected_pooled, rtol=1e-4, atol=1e-5)
+    assert torch.equal(plain, out) and torch.equal(pooled_again, pooled) and torch.equal(pooled_only, pooled)
     assert (pooled[1] == 0).all() and (pooled[-1] == 0).all()
-    # Saved for backward: the normalised rows (over z) and 1/std.
+    # Saved for backward: the normalised rows and 1/std.
     mean, var = x.mean(1, keepdim=True), x.var(1, unbiased=False, keepdim=True)
-    torch.testing.assert_close(saved, (x - mean) / (var + 1e-5).sqrt(), rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(rstd, (var.squeeze(1) + 1e-5).rsqrt())
+    torch.testing.assert_close(xhat, (x - mean) / (var + 1e-5).sqrt(), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(rstd, (var.squeeze(1) + 1e-5).rsqrt(), rtol=1e-4, atol=0)
+
+
+def saved_forward(
+    z: torch.Tensor, offsets: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``layer_forward``'s saved tensors for pre-activations ``z`` (an identity weight, no base)."""
+    features = z.shape[1]
+    _, xhat, rstd, pooled = kernels.layer_forward(z, torch.eye(features), z.new_zeros(features), offsets, gamma,
+                                                  beta, 1e-5, True, True)
+    assert xhat is not None and rstd is not None
+    return xhat, rstd, pooled
 
 
 @pytest.mark.parametrize(("rows", "features", "threads"), [(300, 64, 1), (9000, 64, 2), (9000, 5, 2)])
@@ -97,10 +110,7 @@ def test_backward_matches_autograd(rows: int, features: int, threads: int, uses:
     assert x.grad is not None and g.grad is not None and b.grad is not None
 
     with torch_threads(threads):
-        xhat = z.clone()
-        _, rstd, pooled_native = kernels.norm_relu_pool_forward(xhat, gamma.new_zeros(features), offsets, gamma, beta,
-                                                                1e-5, True, True)
-        assert rstd is not None
+        xhat, rstd, pooled_native = saved_forward(z, offsets, gamma, beta)
         grad_z, grad_rows, grad_gamma, grad_beta = kernels.norm_relu_pool_backward(
             xhat, rstd, offsets, gamma, beta, pooled_native, grad_out, grad_pooled
         )
@@ -112,16 +122,14 @@ def test_backward_matches_autograd(rows: int, features: int, threads: int, uses:
     torch.testing.assert_close(grad_beta, b.grad, rtol=1e-4, atol=1e-4 * b.grad.abs().max().item())
 
 
-def test_same_threads_give_bitwise_the_same_gradients() -> None:
+def test_same_threads_give_bitwise_the_same_results() -> None:
     z, _, offsets = ragged(20000, 500, 64, seed=4)
     gamma, beta = norm_parameters(64, 5)
     grad_out = torch.randn(20000, 64)
     runs = []
     with torch_threads(2):
         for _ in range(3):
-            xhat = z.clone()
-            _, rstd, pooled = kernels.norm_relu_pool_forward(xhat, beta, offsets, gamma, beta, 1e-5, True, True)
-            assert rstd is not None
+            xhat, rstd, pooled = saved_forward(z, offsets, gamma, beta)
             runs.append(kernels.norm_relu_pool_backward(xhat, rstd, offsets, gamma, beta, pooled, grad_out, None))
     for run in runs[1:]:
         assert all(torch.equal(a, b) for a, b in zip(run, runs[0], strict=True))
@@ -130,14 +138,17 @@ def test_same_threads_give_bitwise_the_same_gradients() -> None:
 def test_rejects_what_it_cannot_take() -> None:
     z, _, offsets = ragged(100, 10, 8, seed=0)
     gamma, beta = norm_parameters(8, 0)
+    weight = torch.eye(8)
     with pytest.raises(ValueError, match="float32"):
-        kernels.norm_relu_pool_forward(z.double(), beta, offsets, gamma, beta, 1e-5, True, True)
+        kernels.layer_forward(z.double(), weight, beta, offsets, gamma, beta, 1e-5, True, True)
     with pytest.raises(ValueError, match="contiguous"):
-        kernels.norm_relu_pool_forward(z.t().contiguous().t(), beta, offsets, gamma, beta, 1e-5, True, True)
+        kernels.layer_forward(z, weight, beta, offsets, gamma.expand(2, 8)[:, 0], beta, 1e-5, True, True)
     with pytest.raises(ValueError, match="end at the 99 rows"):
-        kernels.norm_relu_pool_forward(z[:99].clone(), beta, offsets, gamma, beta, 1e-5, True, True)
+        kernels.layer_forward(z[:99], weight, beta, offsets, gamma, beta, 1e-5, True, True)
     with pytest.raises(ValueError, match=r"base must be \[10, 8\] or \[8\]"):
-        kernels.norm_relu_pool_forward(z, torch.zeros(3, 8), offsets, gamma, beta, 1e-5, True, True)
+        kernels.layer_forward(z, weight, torch.zeros(3, 8), offsets, gamma, beta, 1e-5, True, True)
+    with pytest.raises(ValueError, match=r"weight must be \[8, 8\]"):
+        kernels.layer_forward(z, torch.eye(8, 5), beta, offsets, gamma, beta, 1e-5, True, True)
     with pytest.raises(ValueError, match="grad_out or grad_pooled"):
         kernels.norm_relu_pool_backward(z, z[:, 0].clone(), offsets, gamma, beta, z[:10].clone(), None, None)
 

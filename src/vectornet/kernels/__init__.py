@@ -1,10 +1,11 @@
-"""Native CPU kernels: the subgraph layer's LayerNorm -> ReLU -> max-pool, forward and backward, in one pass each.
+"""Native CPU kernels of the subgraph layer: its forward in one pass, its LayerNorm -> ReLU -> max-pool backward in one.
 
-Done with torch ops, that part of a layer is about a dozen passes over the ``[V, 64]`` node features (the
-normalisation and its backward, the ReLU and its mask, the scatter max-pool, the gathers and the comparison that
-route the pooled gradient back): memory-bound work that took more time than the layer's GEMMs
-(``benchmarks/results/model_speed.md``). ``subgraph.c`` does it in one pass over the rows forward and one
-backward, parallel over polylines on torch's intra-op threads.
+Done with torch ops, a layer's LayerNorm, ReLU and max-pool are about a dozen passes over the ``[V, 64]`` node
+features (the normalisation and its backward, the ReLU and its mask, the scatter max-pool, the gathers and the
+comparison that route the pooled gradient back): memory-bound work that took more time than the layer's GEMMs.
+``subgraph.c`` computes the forward's GEMM a few rows at a time and normalises, activates and pools those rows
+while they are in registers, so the pre-activations never go to memory; the backward is one pass over the rows.
+Both run over polylines on torch's intra-op threads; the backward's GEMMs stay torch's.
 
 The C file is compiled on first use with the system's C compiler (``$CC``, else ``cc``) for this CPU and OpenMP,
 and cached under ``$VECTORNET_CACHE_DIR`` (default ``~/.cache/vectornet``), keyed by the source, the compiler,
@@ -97,9 +98,9 @@ def _load() -> _Library:
     # kernels run on the same thread pool as torch's ops.
     library = ctypes.CDLL(str(target))
     pointer, size = ctypes.c_void_p, ctypes.c_int64
-    library.vn_norm_relu_pool_forward.argtypes = [size, size, pointer, pointer, pointer, size, *[pointer] * 5,
-                                                  ctypes.c_float, ctypes.c_int]
-    library.vn_norm_relu_pool_forward.restype = None
+    library.vn_layer_forward.argtypes = [size, size, size, size, pointer, pointer, pointer, pointer, size, pointer,
+                                         pointer, ctypes.c_float, *[pointer] * 4, ctypes.c_int]
+    library.vn_layer_forward.restype = None
     library.vn_norm_relu_pool_backward.argtypes = [size, size, *[pointer] * 11, ctypes.c_int]
     library.vn_norm_relu_pool_backward.restype = None
     library.vn_max_features.restype = ctypes.c_int
@@ -146,8 +147,9 @@ def _pointer(tensor: torch.Tensor | None) -> int | None:
 
 
 def _threads(rows: int) -> int:
-    # A batch-1 scene (about 800 rows) is done before a second thread would have started.
-    return 1 if rows < 4096 else torch.get_num_threads()
+    # A second thread pays from a few hundred rows on (a batch-1 scene has about 800); the thread count itself is
+    # torch's, which vectornet.cpu.threads_for sets per batch and load.
+    return 1 if rows < 512 else torch.get_num_threads()
 
 
 def _checked(*tensors: torch.Tensor) -> None:
@@ -164,35 +166,42 @@ def _checked_offsets(offsets: torch.Tensor, rows: int) -> None:
         raise ValueError(f"offsets must be [P + 1] and end at the {rows} rows, got shape {list(offsets.shape)}")
 
 
-def norm_relu_pool_forward(
-    z: torch.Tensor, base: torch.Tensor, offsets: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
-    eps: float, nodes: bool, save: bool,
-) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor]:
-    """``(relu(layer_norm(x)), rstd, pooled)`` of ``x = z + base[p]`` for the rows of each polyline ``p``.
+def layer_forward(
+    h: torch.Tensor, weight: torch.Tensor, base: torch.Tensor, offsets: torch.Tensor, gamma: torch.Tensor,
+    beta: torch.Tensor, eps: float, nodes: bool, save: bool,
+) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None, torch.Tensor]:
+    """``(relu(layer_norm(x)), xhat, rstd, pooled)`` of one layer, ``x = h W^T + base[p]`` on polyline ``p``'s rows.
 
-    Polyline ``p`` owns rows ``offsets[p]:offsets[p + 1]`` of the ``[V, D]`` ``z``. ``base`` is ``[P, D]`` (a
-    row per polyline) or ``[D]`` (one row for all, a bias). ``pooled`` is ``[P, D]``, each polyline's max of the
-    ReLU output (zeros for an empty polyline). The node output is None unless ``nodes``. With ``save``, ``z`` is
-    overwritten by the normalised rows and ``rstd`` (``[V]``, the reciprocal standard deviations) is returned:
-    what :func:`norm_relu_pool_backward` takes; without it, the node output is written over ``z``.
+    Polyline ``p`` owns rows ``offsets[p]:offsets[p + 1]`` of the ``[V, K]`` node features ``h``; ``weight`` is
+    ``[D, K]`` and ``base`` ``[P, D]`` (a row per polyline) or ``[D]`` (one row for all, a bias). ``pooled`` is
+    ``[P, D]``, each polyline's max of the ReLU output (zeros for an empty polyline). The node output is None
+    unless ``nodes``; ``xhat`` (``[V, D]``, the normalised rows) and ``rstd`` (``[V]``, the reciprocal standard
+    deviations) are None unless ``save``: they are what :func:`norm_relu_pool_backward` takes.
     """
     library = _library()
     assert library is not None, "native kernels are not available"
-    _checked(z, base, gamma, beta)
-    _checked_offsets(offsets, z.shape[0])
-    rows, features = z.shape
+    h = h.contiguous()
+    # [K, D]: the GEMM reads one row of it per step of the reduction.
+    weight_t = weight.t().contiguous()
+    _checked(h, weight_t, base, gamma, beta)
+    _checked_offsets(offsets, h.shape[0])
+    (rows, width), features = h.shape, weight.shape[0]
+    if weight.shape[1] != width:
+        raise ValueError(f"weight must be [{features}, {width}] for {width}-wide rows, got {list(weight.shape)}")
     if features > library.max_features:
         raise ValueError(f"native kernels take at most {library.max_features} features, got {features}")
     polylines = offsets.shape[0] - 1
     if base.shape not in ((polylines, features), (features,)):
         raise ValueError(f"base must be [{polylines}, {features}] or [{features}], got {list(base.shape)}")
-    out = (torch.empty_like(z) if save else z) if nodes else None
-    rstd = z.new_empty(rows) if save else None
-    pooled = z.new_empty(polylines, features)
-    library.vn_norm_relu_pool_forward(polylines, features, offsets.data_ptr(), z.data_ptr(), base.data_ptr(),
-                                      features if base.dim() == 2 else 0, _pointer(out), _pointer(rstd),
-                                      pooled.data_ptr(), gamma.data_ptr(), beta.data_ptr(), eps, _threads(rows))
-    return out, rstd, pooled
+    out = h.new_empty(rows, features) if nodes else None
+    xhat = h.new_empty(rows, features) if save else None
+    rstd = h.new_empty(rows) if save else None
+    pooled = h.new_empty(polylines, features)
+    library.vn_layer_forward(rows, polylines, width, features, offsets.data_ptr(), h.data_ptr(),
+                             weight_t.data_ptr(), base.data_ptr(), features if base.dim() == 2 else 0,
+                             gamma.data_ptr(), beta.data_ptr(), eps, _pointer(out), _pointer(xhat), _pointer(rstd),
+                             pooled.data_ptr(), _threads(rows))
+    return out, xhat, rstd, pooled
 
 
 def norm_relu_pool_backward(
@@ -201,8 +210,8 @@ def norm_relu_pool_backward(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(grad_z [V, D], grad_z summed per polyline [P, D], grad_gamma [D], grad_beta [D])``.
 
-    The backward of :func:`norm_relu_pool_forward` (``save=True``), given the gradients of its node output
-    and/or of ``pooled`` (at least one).
+    The backward of :func:`layer_forward`'s LayerNorm, ReLU and max-pool (``save=True``), given the gradients
+    of its node output and/or of ``pooled`` (at least one).
     """
     library = _library()
     assert library is not None, "native kernels are not available"

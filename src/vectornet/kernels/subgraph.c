@@ -1,14 +1,14 @@
-/* LayerNorm -> ReLU -> polyline max-pool of one subgraph layer (paper §3.2), forward and backward, in one pass
- * over the [V, D] rows each (vectornet/kernels/__init__.py builds and loads this file; vectornet/model/subgraph.py
- * calls it).
+/* One subgraph layer (paper §3.2), on the CPU: forward, its GEMM, LayerNorm, ReLU and polyline max-pool in one
+ * pass over the rows; backward, the LayerNorm's, ReLU's and max-pool's gradients in one pass. Built and loaded by
+ * vectornet/kernels/__init__.py, called by vectornet/model/subgraph.py.
  *
  * Rows are grouped by polyline: polyline p owns rows offsets[p] .. offsets[p + 1] - 1 (the batch's
- * vector_polyline is non-decreasing), so each polyline is pooled by one thread, without atomics. Work is split
- * over polylines with a static schedule, so for a given thread count the per-thread partial sums, and so every
+ * vector_polyline is non-decreasing), so each polyline is pooled by one thread, without atomics. The work is
+ * split over the threads in fixed shares, so for a given thread count the per-thread partial sums, and so every
  * result, are the same on every run.
  *
- * Built without FMA contraction: the backward recomputes y = xhat * gamma + beta and compares it with the pooled
- * maximum, which must be bit for bit the value the forward pooled.
+ * Built without FMA contraction (but for the GEMM): the backward recomputes y = xhat * gamma + beta and compares
+ * it with the pooled maximum, which must be bit for bit the value the forward pooled.
  */
 #include <math.h>
 #include <stdint.h>
@@ -43,55 +43,142 @@ VN_INLINE float norm_row(const float *restrict z, const float *restrict base, fl
     return rstd;
 }
 
-VN_INLINE void forward_polyline(const int64_t begin, const int64_t end, const int64_t D, float *z,
-                                const float *restrict base, float *out, float *restrict rstd, float *restrict pool,
-                                const float *restrict gamma, const float *restrict beta, const float eps) {
+/* One row of the forward: x = z + base (base may be NULL), y = layer_norm(x) (gamma, beta), v = relu(y) into out
+ * (unless NULL) and into the running max pool; xhat and *rstd kept for the backward unless NULL. */
+VN_INLINE void forward_row(const float *restrict z, const float *restrict base, const int64_t D,
+                           float *restrict out, float *restrict xhat_out, float *restrict rstd,
+                           float *restrict pool, const float *restrict gamma, const float *restrict beta,
+                           const float eps) {
     float xhat[VN_MAX_D];
-    /* ReLU output is >= 0, so 0 is the max-pool's identity, and an empty polyline pools to 0. */
-    for (int64_t d = 0; d < D; ++d) pool[d] = 0.f;
-    for (int64_t i = begin; i < end; ++i) {
-        float *row = z + i * D;
-        const float r = base ? norm_row(row, base, xhat, D, eps) : norm_row(row, NULL, xhat, D, eps);
-        if (rstd) {
-            memcpy(row, xhat, (size_t)D * sizeof(float));
-            rstd[i] = r;
+    const float r = base ? norm_row(z, base, xhat, D, eps) : norm_row(z, NULL, xhat, D, eps);
+    if (xhat_out) {
+        memcpy(xhat_out, xhat, (size_t)D * sizeof(float));
+        *rstd = r;
+    }
+    if (out) {
+#pragma omp simd
+        for (int64_t d = 0; d < D; ++d) {
+            const float y = xhat[d] * gamma[d] + beta[d];
+            const float v = y > 0.f ? y : 0.f;
+            out[d] = v;
+            pool[d] = v > pool[d] ? v : pool[d];
         }
-        if (out) {
-            float *o = out + i * D; /* may be row itself (inference) */
+    } else {
 #pragma omp simd
-            for (int64_t d = 0; d < D; ++d) {
-                const float y = xhat[d] * gamma[d] + beta[d];
-                const float v = y > 0.f ? y : 0.f;
-                o[d] = v;
-                pool[d] = v > pool[d] ? v : pool[d];
-            }
-        } else {
-#pragma omp simd
-            for (int64_t d = 0; d < D; ++d) {
-                const float y = xhat[d] * gamma[d] + beta[d];
-                pool[d] = y > pool[d] ? y : pool[d];
-            }
+        for (int64_t d = 0; d < D; ++d) {
+            const float y = xhat[d] * gamma[d] + beta[d];
+            pool[d] = y > pool[d] ? y : pool[d];
         }
     }
 }
 
-/* Forward of P polylines of D features. The pre-LayerNorm rows are x = z + base[p] for the rows of polyline p,
- * z [V, D], base [P, D] with base_stride D or [D] with base_stride 0 (or NULL: x = z). Writes pooled [P, D], the
- * per-polyline max of relu(layer_norm(x)); out [V, D] = relu(layer_norm(x)) unless out is NULL (out may be z);
- * unless rstd is NULL, z <- xhat (the normalised rows) and rstd [V], which the backward takes. */
-void vn_norm_relu_pool_forward(const int64_t P, const int64_t D, const int64_t *restrict offsets, float *z,
-                               const float *restrict base, const int64_t base_stride, float *out, float *restrict rstd, float *restrict pooled,
-                               const float *restrict gamma, const float *restrict beta, const float eps,
-                               const int threads) {
-#pragma omp parallel for num_threads(threads) schedule(static)
-    for (int64_t p = 0; p < P; ++p) {
-        const float *row_base = base ? base + p * base_stride : NULL;
-        if (D == 64)
-            forward_polyline(offsets[p], offsets[p + 1], 64, z, row_base, out, rstd, pooled + p * 64, gamma, beta,
-                             eps);
-        else
-            forward_polyline(offsets[p], offsets[p + 1], D, z, row_base, out, rstd, pooled + p * D, gamma, beta,
-                             eps);
+/* The GEMM z = h W^T, for VN_ROWS rows at a time, of the 64-wide layers (the paper's width): the rows' 64
+ * outputs stay in vector registers over the whole reduction, and z never goes to memory, only to the caller's
+ * small block. One 64-byte vector type; with AVX-512 it is one register, so 4 rows are 16 accumulators, else
+ * (AVX2: two registers each) one row at a time. FMA contraction is on here, as in a BLAS; the forward row above
+ * and the backward keep it off. */
+typedef float vn_v16 __attribute__((vector_size(64), aligned(4)));
+#ifdef __AVX512F__
+#define VN_ROWS 4
+#else
+#define VN_ROWS 1
+#endif
+
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=fast")
+static void gemm_rows_64(const float *restrict h, const int64_t K, const float *restrict wt, const int rows,
+                         float *restrict z) {
+    vn_v16 acc[VN_ROWS][4];
+    for (int r = 0; r < VN_ROWS; ++r)
+        for (int j = 0; j < 4; ++j) acc[r][j] = (vn_v16){0};
+    if (rows == VN_ROWS) {
+        for (int64_t k = 0; k < K; ++k) {
+            const vn_v16 *w = (const vn_v16 *)(wt + k * 64);
+            const vn_v16 w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];
+            for (int r = 0; r < VN_ROWS; ++r) {
+                const float a = h[r * K + k];
+                acc[r][0] += a * w0;
+                acc[r][1] += a * w1;
+                acc[r][2] += a * w2;
+                acc[r][3] += a * w3;
+            }
+        }
+    } else {
+        for (int r = 0; r < rows; ++r)
+            for (int64_t k = 0; k < K; ++k) {
+                const vn_v16 *w = (const vn_v16 *)(wt + k * 64);
+                const float a = h[r * K + k];
+                for (int j = 0; j < 4; ++j) acc[r][j] += a * w[j];
+            }
+    }
+    for (int r = 0; r < rows; ++r)
+        for (int j = 0; j < 4; ++j) *(vn_v16 *)(z + r * 64 + j * 16) = acc[r][j];
+}
+
+/* Any other width: one row, the reduction outermost so that the inner loop runs over the outputs. */
+static void gemm_row(const float *restrict h, const int64_t K, const float *restrict wt, const int64_t D,
+                     float *restrict z) {
+    for (int64_t d = 0; d < D; ++d) z[d] = 0.f;
+    for (int64_t k = 0; k < K; ++k) {
+        const float a = h[k];
+        const float *restrict w = wt + k * D;
+#pragma omp simd
+        for (int64_t d = 0; d < D; ++d) z[d] += a * w[d];
+    }
+}
+#pragma GCC pop_options
+
+/* The first polyline that starts at or after row `row` (P if none): threads split the rows evenly, at polyline
+ * boundaries, so that each polyline is pooled by one thread. */
+static int64_t polyline_at(const int64_t *restrict offsets, const int64_t P, const int64_t row) {
+    int64_t lo = 0, hi = P;
+    while (lo < hi) {
+        const int64_t mid = lo + (hi - lo) / 2;
+        if (offsets[mid] < row) lo = mid + 1; else hi = mid;
+    }
+    return lo;
+}
+
+/* Forward of one subgraph layer over P polylines: x = h W^T + base[p] for the rows of polyline p, h [V, K], wt
+ * [K, D] (W transposed), base [P, D] with base_stride D or the bias [D] with base_stride 0. Writes pooled [P, D],
+ * the per-polyline max of relu(layer_norm(x)) (0 for an empty polyline); out [V, D] = relu(layer_norm(x))
+ * unless out is NULL; xhat [V, D] (the normalised rows) and rstd [V] unless xhat is NULL, for the backward. */
+void vn_layer_forward(const int64_t V, const int64_t P, const int64_t K, const int64_t D,
+                      const int64_t *restrict offsets, const float *restrict h, const float *restrict wt,
+                      const float *restrict base, const int64_t base_stride, const float *restrict gamma,
+                      const float *restrict beta, const float eps, float *restrict out, float *restrict xhat,
+                      float *restrict rstd, float *restrict pooled, const int threads) {
+#pragma omp parallel num_threads(threads)
+    {
+        const int64_t t = omp_get_thread_num(), T = omp_get_num_threads();
+        const int64_t first = polyline_at(offsets, P, V * t / T);
+        const int64_t last = t + 1 == T ? P : polyline_at(offsets, P, V * (t + 1) / T);
+        /* ReLU output is >= 0, so 0 is the max-pool's identity, and an empty polyline pools to 0. */
+        memset(pooled + first * D, 0, (size_t)((last - first) * D) * sizeof(float));
+        const int64_t end = offsets[last];
+        int64_t p = first;
+        float z[VN_ROWS * VN_MAX_D];
+        for (int64_t i = offsets[first]; i < end; i += VN_ROWS) {
+            const int rows = end - i < VN_ROWS ? (int)(end - i) : VN_ROWS;
+            if (D == 64)
+                gemm_rows_64(h + i * K, K, wt, rows, z);
+            else
+                for (int r = 0; r < rows; ++r) gemm_row(h + (i + r) * K, K, wt, D, z + r * D);
+            for (int r = 0; r < rows; ++r) {
+                const int64_t row = i + r;
+                while (row >= offsets[p + 1]) ++p;
+                const float *row_base = base ? base + p * base_stride : NULL;
+                float *row_out = out ? out + row * D : NULL;
+                float *row_xhat = xhat ? xhat + row * D : NULL;
+                float *row_rstd = xhat ? rstd + row : NULL;
+                if (D == 64)
+                    forward_row(z + r * 64, row_base, 64, row_out, row_xhat, row_rstd, pooled + p * 64, gamma,
+                                beta, eps);
+                else
+                    forward_row(z + r * D, row_base, D, row_out, row_xhat, row_rstd, pooled + p * D, gamma,
+                                beta, eps);
+            }
+        }
     }
 }
 
@@ -152,7 +239,7 @@ VN_INLINE void backward_polyline(const int64_t begin, const int64_t end, const i
     }
 }
 
-/* Backward of vn_norm_relu_pool_forward (xhat, rstd and pooled as it wrote them). grad_out [V, D] (the gradient
+/* Backward of vn_layer_forward after its GEMM (xhat, rstd and pooled as it wrote them). grad_out [V, D] (the gradient
  * of out) and grad_pooled [P, D] may each be NULL, not both. Writes grad_z [V, D] (of the pre-LayerNorm rows),
  * grad_base [P, D] (grad_z summed per polyline: the gradient of a per-polyline term of z) and, per thread t,
  * partial[t, 0, :] and partial[t, 1, :], that thread's share of the gradients of gamma and beta ([threads, 2, D],

@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.utils import flop_counter
+from torch.utils._python_dispatch import _get_current_dispatch_mode
 
 from vectornet import kernels
 
@@ -190,25 +191,26 @@ def polyline_offsets(vector_polyline: torch.Tensor, num_polylines: int) -> torch
 def _native(x: torch.Tensor, weight: torch.Tensor) -> bool:
     """Whether layers of ``weight.shape[0]`` features on ``x`` run on :mod:`vectornet.kernels` (else torch ops).
 
-    They do in eager float32 on the CPU, not under autocast, tracing, ``torch.compile`` or export.
+    They do in eager float32 on the CPU, not under autocast, tracing, ``torch.compile`` or export, nor under a
+    dispatch mode (such as the FLOP counter), which would not see the kernels' GEMMs.
     """
     return (
         all(t.device.type == "cpu" and t.dtype == torch.float32 and type(t) in (torch.Tensor, nn.Parameter)
             for t in (x, weight))
         and not torch.is_autocast_enabled("cpu") and not torch.jit.is_tracing()  # type: ignore[attr-defined,no-untyped-call]
         and not torch.compiler.is_compiling() and not torch.compiler.is_exporting()
-        and not torch.onnx.is_in_onnx_export() and kernels.available(weight.shape[0])
+        and not torch.onnx.is_in_onnx_export() and _get_current_dispatch_mode() is None
+        and kernels.available(weight.shape[0])
     )
 
 
 class _NativeLayer(torch.autograd.Function):
     """A whole layer, ``relu(layer_norm(h W^T + base))`` and its polyline max-pool, on the native kernels.
 
-    ``base`` is ``[P, hidden]``, a row per polyline, or the ``[hidden]`` bias; the kernel adds it as it reads the
-    GEMM's rows, so that no ``[V, hidden]`` gather is written. The kernels' backward gives the pre-LayerNorm
-    gradient together with its per-polyline sums, which are ``base``'s gradient; the GEMMs stay torch's (the
-    weight gradient through :func:`weight_grad`). The normalised rows are written over the GEMM's output, which
-    nothing else holds.
+    ``base`` is ``[P, hidden]``, a row per polyline, or the ``[hidden]`` bias; the kernel adds it to the GEMM's
+    rows, so that no ``[V, hidden]`` gather is written. The kernels' backward gives the pre-LayerNorm gradient
+    together with its per-polyline sums, which are ``base``'s gradient; the backward's GEMMs are torch's (the
+    weight gradient through :func:`weight_grad`).
     """
 
     @staticmethod
@@ -216,11 +218,10 @@ class _NativeLayer(torch.autograd.Function):
         ctx: torch.autograd.function.FunctionCtx, h: torch.Tensor, weight: torch.Tensor, base: torch.Tensor,
         gamma: torch.Tensor, beta: torch.Tensor, offsets: torch.Tensor, eps: float, nodes: bool,
     ) -> tuple[torch.Tensor | None, torch.Tensor]:
-        z = h.mm(weight.t())
-        out, rstd, pooled = kernels.norm_relu_pool_forward(z, base, offsets, gamma, beta, eps, nodes, save=True)
-        assert rstd is not None
+        out, xhat, rstd, pooled = kernels.layer_forward(h, weight, base, offsets, gamma, beta, eps, nodes, save=True)
+        assert xhat is not None and rstd is not None
         ctx.set_materialize_grads(False)
-        ctx.save_for_backward(h, weight, z, rstd, gamma, beta, pooled, offsets)
+        ctx.save_for_backward(h, weight, xhat, rstd, gamma, beta, pooled, offsets)
         ctx.per_polyline = base.dim() == 2  # type: ignore[attr-defined]
         return out, pooled
 
@@ -297,8 +298,8 @@ class SubgraphLayer(nn.Module):
                     h, node_weight, base, norm.weight, norm.bias, offsets, norm.eps, nodes
                 )
             else:
-                out, _, pooled_out = kernels.norm_relu_pool_forward(
-                    h.mm(node_weight.t()), base, offsets, norm.weight, norm.bias, norm.eps, nodes, save=False
+                out, _, _, pooled_out = kernels.layer_forward(
+                    h, node_weight, base, offsets, norm.weight, norm.bias, norm.eps, nodes, save=False
                 )
             return out, pooled_out
         z = project_nodes(h, node_weight, base, rows)
