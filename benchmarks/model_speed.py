@@ -12,9 +12,11 @@ figure is the median over repeats. The process keeps freed memory for reuse (:fu
 retain_freed_memory`), as the CLI, the Predictor and training do. Writes benchmarks/results/model_speed.json
 and .md.
 
-The model is the default one with the paper's node completion on (``ModelConfig(node_completion=True)``), the
-architecture the figures before issue 14 were measured on. Reference (the closest public reproduction, same
-2-core machine, same scene, batch 64): 216 targets/s training, ~900 targets/s inference, 2.6 ms batch-1 latency.
+Each thread count also times training and inference with the subgraph layers as torch ops instead of the native
+kernels (:mod:`vectornet.kernels`), in the same run. The model is the default one with the paper's node
+completion on (``ModelConfig(node_completion=True)``), the architecture the figures before issue 14 were
+measured on. Reference (the closest public reproduction, same 2-core machine, same scene, batch 64): 216
+targets/s training, ~900 targets/s inference, 2.6 ms batch-1 latency.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from typing import Any, Final
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from vectornet import kernels
 from vectornet.compiled import COMPILE_OPTIONS, CompiledModel
 from vectornet.cpu import SMALL_BATCH_VECTORS, BusyCores, cpu_name, retain_freed_memory, threads_for, torch_threads
 from vectornet.data.paper_scene import paper_average_sample
@@ -135,6 +138,12 @@ def measure(args: argparse.Namespace, threads: int, batch: Batch, single: Batch)
     infer_bf16_s = median_seconds(inference_step(model, batch, bf16=True), args.repeats, args.inner * 4, args.warmup)
     latency_bf16_s = median_seconds(inference_step(model, single, bf16=True), args.repeats, args.inner * 20,
                                     args.warmup * 10)
+    # The same model with the subgraph layers as torch ops (what runs without a C compiler, or on a GPU).
+    with kernels.disabled():
+        model.train()
+        train_torch_s = median_seconds(train_step(model, batch, generator), args.repeats, args.inner, args.warmup)
+        model.eval()
+        infer_torch_s = median_seconds(inference_step(model, batch), args.repeats, args.inner * 4, args.warmup)
     flops = flops_per_target(VectorNet(MODEL).eval(), batch)
     peak = matmul_gflops(args.matmul_size, args.repeats)
     infer_gflops = flops * batch.num_scenes / infer_s / 1e9
@@ -148,6 +157,8 @@ def measure(args: argparse.Namespace, threads: int, batch: Batch, single: Batch)
         "inference_gflops_per_s": infer_gflops,
         "machine_matmul_gflops_per_s": peak,
         "inference_fraction_of_matmul_peak": infer_gflops / peak,
+        "train_torch_ops_targets_per_s": batch.num_scenes / train_torch_s,
+        "inference_torch_ops_targets_per_s": batch.num_scenes / infer_torch_s,
     }
 
 
@@ -292,7 +303,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "model": MODEL.to_dict(),
             "batch": args.batch, "threads": args.threads, "repeats": args.repeats, "inner": args.inner,
             "compile": args.compile, "compile_options": COMPILE_OPTIONS, "onnx": args.onnx,
-            "retain_freed_memory": retained, "torch": torch.__version__, "python": platform.python_version(),
+            "retain_freed_memory": retained, "native_kernels": kernels.available(), "torch": torch.__version__,
+            "python": platform.python_version(),
             "machine": platform.machine(), "cpu": cpu_name(), "cpu_count": os.cpu_count(),
             "load_average_before": load_before, "load_average_after": os.getloadavg(),
             "scene": "paper_average_sample: 17 map polylines / 205 vectors, 59 agent polylines / 590 vectors",
@@ -334,13 +346,18 @@ def markdown(result: dict[str, Any]) -> str:
               f"{result['inference_runtime']} (bf16: {result['inference_bf16_runtime']}). "
               "bf16 (`train.precision=bf16`, `--precision bf16`) is faster only on a CPU with native bfloat16 "
               "(AVX-512 bf16 or AMX); docs/experiments.md gives its accuracy.", "",
-              "| threads | train targets/s | bf16 train targets/s | inference targets/s | batch-1 ms "
-              "| inference % of matmul peak | bf16 inference targets/s | bf16 batch-1 ms |",
-              "|---|---|---|---|---|---|---|---|"]
+              f"Native kernels (vectornet.kernels, docs/model.md): {'on' if setup['native_kernels'] else 'OFF'}. "
+              "The torch-ops columns are the same model with the subgraph layers as torch ops (no C compiler, "
+              "or a GPU), timed in the same run.", "",
+              "| threads | train targets/s | train, torch ops | bf16 train targets/s | inference targets/s "
+              "| inference, torch ops | batch-1 ms | inference % of matmul peak | bf16 inference targets/s "
+              "| bf16 batch-1 ms |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for threads, r in result["by_threads"].items():
         lines.append(
-            f"| {threads} | {r['train_targets_per_s']:.0f} | {r['train_bf16_targets_per_s']:.0f} | "
-            f"{r['inference_targets_per_s']:.0f} | "
+            f"| {threads} | {r['train_targets_per_s']:.0f} | {r['train_torch_ops_targets_per_s']:.0f} | "
+            f"{r['train_bf16_targets_per_s']:.0f} | {r['inference_targets_per_s']:.0f} | "
+            f"{r['inference_torch_ops_targets_per_s']:.0f} | "
             f"{r['batch1_latency_ms']:.3f} | {100 * r['inference_fraction_of_matmul_peak']:.1f}% "
             f"(of {r['machine_matmul_gflops_per_s']:.1f} GFLOP/s) | {r['inference_bf16_targets_per_s']:.0f} | "
             f"{r['batch1_latency_bf16_ms']:.3f} |"
