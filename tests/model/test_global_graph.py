@@ -86,6 +86,33 @@ def test_arbitrary_query_rows_come_back_in_order(make_batch: Callable[..., Batch
     torch.testing.assert_close(out, full[rows])
 
 
+@pytest.mark.parametrize("heads", [1, 2])
+def test_query_subset_has_the_gradients_of_every_row_then_selecting(make_batch: Callable[..., Batch],
+                                                                    heads: int) -> None:
+    """A query subset projects its queries back through W_K and W_V instead of projecting every polyline: the
+    same function, so the same gradients for the nodes and every parameter."""
+    torch.manual_seed(0)
+    batch = make_batch(1, polylines=(6, 3, 8))
+    graph = GlobalGraph(D, width=8, heads=heads, logit_scale_init=2.0)
+    layout = SceneLayout.build(batch.polyline_scene, batch.polyline_offsets)
+    rows = torch.tensor([12, 0, 7, 3])
+    weights = torch.randn(4, 8, generator=torch.Generator().manual_seed(2))
+    grads = []
+    for subset in (True, False):
+        graph.zero_grad()
+        x = nodes(batch).requires_grad_()
+        if subset:
+            out, _ = graph(x, layout, QueryLayout.of_rows(rows, batch.polyline_scene, batch.num_scenes))
+        else:
+            out = graph(x, layout, QueryLayout.all_rows(layout))[0][rows]
+        (out * weights).sum().backward()
+        assert x.grad is not None
+        grads.append([x.grad] + [p.grad.clone() for p in graph.parameters() if p.grad is not None])
+    assert len(grads[0]) == len(grads[1])
+    for ours, expected in zip(*grads, strict=True):
+        torch.testing.assert_close(ours, expected, atol=1e-6, rtol=1e-5)
+
+
 def test_attention_never_crosses_scenes(make_batch: Callable[..., Batch]) -> None:
     torch.manual_seed(0)
     batch = make_batch(2, polylines=(5, 9, 3))

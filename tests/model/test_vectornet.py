@@ -157,7 +157,8 @@ def test_flop_counter_sees_every_matmul() -> None:
 
     v, p = AGENT_VECTORS + MAP_VECTORS, AGENT_POLYLINES + MAP_POLYLINES
     subgraph = v * (24 * 64 + 2 * 64 * 64) + p * 2 * 64 * 64
-    global_graph = p * 66 * 128 + 66 * 64 + 2 * p * 64
+    # The target's query, projected back through W_K, its logits and weighted sum over the p polylines, then W_V.
+    global_graph = 66 * 64 + 64 * 66 + 2 * p * 66 + 66 * 64
     # The paper's decoder reads the 64-wide global output; with target_skip also the 64-wide polyline feature.
     for config, decoder_in in ((ModelConfig.paper(), 64), (ModelConfig(), 128)):
         model = VectorNet(config).eval()

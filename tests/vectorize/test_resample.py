@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from vectornet.vectorize.resample import close_polygons, offsets_from_counts, ragged_arange, resample_polylines
@@ -65,6 +65,7 @@ def test_ragged_arange() -> None:
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(polyline, min_size=1, max_size=6), st.floats(0.3, 5.0))
+@example(lines=[[(0.0, 0.0), (0.0, 1.1920928955078125e-07)]], spacing=1.0)
 def test_batched_equals_one_by_one_and_spacing(lines: list[list[tuple[float, float]]], spacing: float) -> None:
     xy, off = _flatten(lines)
     out, out_off = resample_polylines(xy, off, spacing)
@@ -77,7 +78,8 @@ def test_batched_equals_one_by_one_and_spacing(lines: list[list[tuple[float, flo
             continue
         pts = np.asarray(line, dtype=np.float64)
         np.testing.assert_allclose(got[0], pts[0], atol=1e-9)
-        np.testing.assert_allclose(got[-1], pts[-1], atol=1e-9)
+        # A polyline no longer than 1e-6 spacings is one point, its start: its end lies within that length.
+        np.testing.assert_allclose(got[-1], pts[-1], atol=max(1e-9, 1e-6 * spacing))
         length = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
         # Key points every `spacing` of arc length, then the end point: chords never exceed the spacing.
         chords = np.linalg.norm(np.diff(got, axis=0), axis=1)

@@ -126,26 +126,48 @@ class AttentionLayer(nn.Module):
         """
         b, pmax, h = layout.num_scenes, layout.max_polylines, self.heads
         d = self.width // h
-        kv = self.key_value(x)
-        kv_pad = kv.new_zeros(b * pmax, 2 * self.width).index_copy_(0, layout.flat, kv)
-        keys, values = kv_pad.view(b, pmax, 2, h, d).permute(2, 0, 3, 1, 4).unbind(0)  # [B, h, Pmax, d] each
         q = self.query(x if queries.rows is None else x.index_select(0, queries.rows))
         qmax = queries.max_queries
         if queries.flat is not None:
             q = q.new_zeros(b * qmax, self.width).index_copy_(0, queries.flat, q)
-        q_pad = q.view(b, qmax, h, d).transpose(1, 2)
-        logits = torch.matmul(q_pad, keys.transpose(-1, -2))  # [B, h, Qmax, Pmax]
-        if self.scale != 1.0:
-            logits = logits * self.scale
-        if self.log_logit_scale is not None:
-            logits = logits * self.log_logit_scale.exp()
-        logits = logits.masked_fill(~layout.key_valid.view(b, 1, 1, pmax), float("-inf"))
-        weights = torch.softmax(logits, dim=-1)
-        out = torch.matmul(weights, values).transpose(1, 2).reshape(b * qmax, self.width)
+        q_pad = q.view(b, qmax, h, d).transpose(1, 2)  # [B, h, Qmax, d]
+        if queries.rows is None:
+            kv = self.key_value(x)
+            kv_pad = kv.new_zeros(b * pmax, 2 * self.width).index_copy_(0, layout.flat, kv)
+            keys, values = kv_pad.view(b, pmax, 2, h, d).permute(2, 0, 3, 1, 4).unbind(0)  # [B, h, Pmax, d] each
+            out, weights = self._attend(q_pad, keys, values, layout)
+        else:
+            # A subset of the rows asks (the targets; in training also the masked polylines): the queries are
+            # projected back instead of every polyline forward. q.(W_K x + b_K) = (W_K^T q).x + q.b_K, and q.b_K
+            # is the same for every key of a query, which the softmax ignores; the weights sum to 1, so
+            # sum_j w_j (W_V x_j + b_V) = W_V (sum_j w_j x_j) + b_V. The same function, without the
+            # [sum P, 2 width] projection and its padded copy.
+            x_pad = x.new_zeros(b * pmax, x.shape[1]).index_copy_(0, layout.flat, x).view(b, 1, pmax, -1)
+            w_k, w_v = self.key_value.weight.view(2, h, d, x.shape[1]).unbind(0)  # [h, d, in] each
+            pooled, weights = self._attend(torch.matmul(q_pad, w_k), x_pad, x_pad, layout)  # [B, h, Qmax, in]
+            out = torch.matmul(pooled, w_v.transpose(-1, -2)) + self.key_value.bias[self.width :].view(h, 1, d)
+        out = out.transpose(1, 2).reshape(b * qmax, self.width)
         mean_weights = (weights.mean(1) if h > 1 else weights.squeeze(1)).reshape(b * qmax, pmax)
         if queries.flat is None:
             return out, mean_weights
         return out.index_select(0, queries.flat), mean_weights.index_select(0, queries.flat)
+
+    def _attend(
+        self, q: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, layout: SceneLayout
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(softmax(q keys^T) values, the softmax)`` per scene and head, padded keys masked out.
+
+        ``q`` is ``[B, h, Qmax, c]``, ``keys`` and ``values`` ``[B, h or 1, Pmax, c]``.
+        """
+        logits = torch.matmul(q, keys.transpose(-1, -2))  # [B, h, Qmax, Pmax]
+        if self.scale != 1.0:
+            logits = logits * self.scale
+        if self.log_logit_scale is not None:
+            logits = logits * self.log_logit_scale.exp()
+        logits = logits.masked_fill(~layout.key_valid.view(layout.num_scenes, 1, 1, layout.max_polylines),
+                                    float("-inf"))
+        weights = torch.softmax(logits, dim=-1)
+        return torch.matmul(weights, values), weights
 
 
 class GlobalGraph(nn.Module):
