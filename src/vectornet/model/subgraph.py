@@ -18,11 +18,11 @@ Training also computes each layer's weight gradient ``∂z^T h`` itself (:func:`
 reduction over every vector into a ``hidden × width`` matrix) one GEMM does not keep two threads busy, and a
 batched GEMM over one slice of the vectors per thread does (``benchmarks/results/split_batch.md``).
 
-On the CPU in float32, each layer's LayerNorm -> ReLU -> max-pool runs through the native kernels of
-:mod:`vectornet.kernels` (one pass over the nodes forward, one backward, instead of about a dozen torch ops),
-and the last layer does not write its node features, which nothing reads. Elsewhere (a GPU, bfloat16 autocast,
-export, ``torch.compile``) or without a C compiler the same layer runs as torch ops, to float32 rounding the
-same numbers.
+On the CPU in float32, each layer runs on the native kernels of :mod:`vectornet.kernels`: the forward (GEMM,
+LayerNorm, ReLU, max-pool) in one pass over the nodes, the backward of the LayerNorm, ReLU and max-pool in
+another, instead of about a dozen torch ops; the last layer does not write its node features, which nothing
+reads. Elsewhere (a GPU, bfloat16 autocast, export, ``torch.compile``) or without a C compiler the same layer
+runs as torch ops, to float32 rounding the same numbers.
 """
 
 from __future__ import annotations
