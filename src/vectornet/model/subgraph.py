@@ -188,6 +188,11 @@ def polyline_offsets(vector_polyline: torch.Tensor, num_polylines: int) -> torch
     return offsets
 
 
+# torch.compiler.is_exporting is newer than the oldest torch we support (2.4); its export traces with dynamo,
+# which is_compiling sees, and with fake tensors, which the dispatch-mode check sees.
+_is_exporting = getattr(torch.compiler, "is_exporting", lambda: False)
+
+
 def _native(x: torch.Tensor, weight: torch.Tensor) -> bool:
     """Whether layers of ``weight.shape[0]`` features on ``x`` run on :mod:`vectornet.kernels` (else torch ops).
 
@@ -198,7 +203,7 @@ def _native(x: torch.Tensor, weight: torch.Tensor) -> bool:
         all(t.device.type == "cpu" and t.dtype == torch.float32 and type(t) in (torch.Tensor, nn.Parameter)
             for t in (x, weight))
         and not torch.is_autocast_enabled("cpu") and not torch.jit.is_tracing()  # type: ignore[attr-defined,no-untyped-call]
-        and not torch.compiler.is_compiling() and not torch.compiler.is_exporting()
+        and not torch.compiler.is_compiling() and not _is_exporting()
         and not torch.onnx.is_in_onnx_export() and _get_current_dispatch_mode() is None
         and kernels.available(weight.shape[0])
     )
