@@ -219,3 +219,11 @@ def test_the_cpu_is_named_as_the_kernel_names_it() -> None:
              if ln.startswith("model name")] if cpuinfo.is_file() else []
     name = cpu.cpu_name()
     assert name and (not names or name == names[0])
+
+
+def test_the_cpu_features_are_the_kernels_flags_line() -> None:
+    cpuinfo = Path("/proc/cpuinfo")
+    flags = [ln.split(":", 1)[1].strip() for ln in cpuinfo.read_text().splitlines()
+             if ln.startswith(("flags", "Features"))] if cpuinfo.is_file() else []
+    features = cpu.cpu_features()
+    assert not flags or features == flags[0]

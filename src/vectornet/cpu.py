@@ -47,16 +47,29 @@ _CLOCK_TICKS: Final = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 10
 _retained = False
 
 
+def _cpuinfo_field(*names: str) -> str | None:
+    """The first ``/proc/cpuinfo`` line's value whose key starts with one of ``names`` (None off Linux)."""
+    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as f:
+        for line in f:
+            if line.startswith(names):
+                return line.split(":", 1)[1].strip()
+    return None
+
+
 def cpu_name() -> str:
     """The processor's model name (``/proc/cpuinfo`` on Linux), else what :mod:`platform` knows.
 
     Benchmarks and results record it: timings and speed ratios only compare on the same processor.
     """
-    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as f:
-        for line in f:
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine() or "unknown CPU"
+    return _cpuinfo_field("model name") or platform.processor() or platform.machine() or "unknown CPU"
+
+
+def cpu_features() -> str:
+    """The processor's feature flags (``/proc/cpuinfo``: ``flags`` on x86, ``Features`` on Arm), else its name.
+
+    Code built with ``-march=native`` (:mod:`vectornet.kernels`) runs only where they all exist.
+    """
+    return _cpuinfo_field("flags", "Features") or platform.processor()
 
 
 def retain_freed_memory() -> bool:

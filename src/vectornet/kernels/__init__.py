@@ -33,6 +33,8 @@ from typing import Final
 
 import torch
 
+from vectornet.cpu import cpu_features
+
 SOURCE: Final = Path(__file__).with_name("subgraph.c")
 # -ffp-contract=off: the backward recomputes the forward's activations and compares them bit for bit with the
 # pooled maxima (subgraph.c); -fno-math-errno lets sqrtf be one instruction.
@@ -52,15 +54,6 @@ def _cache_dir() -> Path:
     if os.environ.get(ENV_CACHE):
         return Path(os.environ[ENV_CACHE])
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vectornet"
-
-
-def _cpu_features() -> str:
-    """The CPU's feature flags: a library built with ``-march=native`` runs only where they all exist."""
-    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as f:
-        for line in f:
-            if line.startswith(("flags", "Features")):
-                return line.split(":", 1)[1].strip()
-    return platform.processor()
 
 
 def _build(compiler: str, flags: list[str], target: Path) -> None:
@@ -90,7 +83,7 @@ def _load() -> _Library:
         raise OSError("no C compiler (set $CC, or install gcc)")
     flags = [*_FLAGS, *filter(None, [_NATIVE_ARCH.get(platform.machine())])]
     version = subprocess.run([compiler, "--version"], check=True, capture_output=True, text=True).stdout
-    key = hashlib.sha256("\n".join([SOURCE.read_text(), compiler, version, *flags, _cpu_features()]).encode())
+    key = hashlib.sha256("\n".join([SOURCE.read_text(), compiler, version, *flags, cpu_features()]).encode())
     target = _cache_dir() / f"subgraph-{key.hexdigest()[:20]}.so"
     if not target.exists():
         _build(compiler, flags, target)
@@ -217,11 +210,10 @@ def norm_relu_pool_backward(
     assert library is not None, "native kernels are not available"
     if grad_out is None and grad_pooled is None:
         raise ValueError("norm_relu_pool_backward needs grad_out or grad_pooled")
-    grads = [g.contiguous() for g in (grad_out, grad_pooled) if g is not None]
-    _checked(xhat, rstd, gamma, beta, pooled, *grads)
+    grad_out = None if grad_out is None else grad_out.contiguous()
+    grad_pooled = None if grad_pooled is None else grad_pooled.contiguous()
+    _checked(xhat, rstd, gamma, beta, pooled, *(g for g in (grad_out, grad_pooled) if g is not None))
     _checked_offsets(offsets, xhat.shape[0])
-    grad_out = None if grad_out is None else grads[0]
-    grad_pooled = None if grad_pooled is None else grads[-1]
     rows, features = xhat.shape
     threads = _threads(rows)
     grad_z = torch.empty_like(xhat)
