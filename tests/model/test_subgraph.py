@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import cast
 
 import pytest
 import torch
@@ -9,7 +10,7 @@ import torch.nn.functional as F
 from vectornet import kernels
 from vectornet.cpu import torch_threads
 from vectornet.data.sample import Batch
-from vectornet.model.subgraph import PolylineSubgraph, relu_max_pool, weight_grad
+from vectornet.model.subgraph import PolylineSubgraph, SubgraphLayer, relu_max_pool, weight_grad
 from vectornet.vectorize.features import NUM_FEATURES
 
 
@@ -229,6 +230,39 @@ def test_native_kernels_match_torch_ops(threads: int, hidden: int) -> None:
         torch.testing.assert_close(native[name], value, rtol=1e-4, atol=1e-5 * scale, msg=name)
         torch.testing.assert_close(shuffled[name], value, rtol=1e-4, atol=1e-5 * scale, msg=name)
     assert (native["out"][700] == 0).all()
+
+
+@pytest.mark.skipif(not kernels.available(), reason="native kernels not built (no C compiler)")
+def test_compiled_inference_runs_the_subgraph_as_one_native_op() -> None:
+    """Under torch.compile the kernels are one op in the graph (no graph break), whose outputs are the torch ops'
+    and whose fake implementation gives the shapes and dtype the op returns; with autograd on the graph keeps
+    torch ops (export, which must too, is tests/test_export.py's)."""
+    generator = torch.Generator().manual_seed(3)
+    vector_polyline = torch.randint(0, 90, (900,), generator=generator)  # unsorted, and polylines without vectors
+    vectors = torch.randn(900, NUM_FEATURES, generator=generator)
+    torch.manual_seed(0)
+    model = PolylineSubgraph(NUM_FEATURES, hidden=32)
+    layers = [cast(SubgraphLayer, layer) for layer in model.layers]
+    arguments = (vectors, vector_polyline, 95, [layer.linear.weight.detach() for layer in layers],
+                 [layer.linear.bias.detach() for layer in layers], [layer.norm.weight.detach() for layer in layers],
+                 [layer.norm.bias.detach() for layer in layers], [layer.norm.eps for layer in layers])
+    torch.library.opcheck(torch.ops.vectornet.native_subgraph, arguments, test_utils=("test_schema", "test_faketensor"))
+    with kernels.disabled(), torch.no_grad():
+        expected = model(vectors, vector_polyline, 95)
+    torch.testing.assert_close(torch.ops.vectornet.native_subgraph(*arguments), expected, rtol=1e-4, atol=1e-5)
+
+    def explain(grad: bool) -> tuple[int, int]:
+        with torch.set_grad_enabled(grad):
+            explained = torch._dynamo.explain(model)(vectors, vector_polyline, 95)
+        op = torch.ops.vectornet.native_subgraph
+        calls = sum(node.target in (op, op.default) for graph in explained.graphs for node in graph.graph.nodes)
+        return calls, explained.graph_break_count
+
+    assert explain(grad=False) == (1, 0)
+    assert explain(grad=True)[0] == 0
+    with torch.no_grad():
+        compiled = torch.compile(model, dynamic=True)(vectors, vector_polyline, 95)
+    torch.testing.assert_close(compiled, expected, rtol=1e-4, atol=1e-5)
 
 
 def test_rejects_zero_layers() -> None:

@@ -18,60 +18,6 @@
 #define VN_MAX_D 1024
 #define VN_INLINE static inline __attribute__((always_inline))
 
-/* xhat = (x - mean) / sqrt(var + eps) of one row x = z + base (base may be NULL), as torch's layer_norm (biased
- * variance); returns 1/sqrt(var + eps). */
-VN_INLINE float norm_row(const float *restrict z, const float *restrict base, float *restrict xhat,
-                         const int64_t D, const float eps) {
-    float sum = 0.f;
-#pragma omp simd reduction(+ : sum)
-    for (int64_t d = 0; d < D; ++d) {
-        const float x = base ? z[d] + base[d] : z[d];
-        xhat[d] = x;
-        sum += x;
-    }
-    const float mean = sum / (float)D;
-    float squares = 0.f;
-#pragma omp simd reduction(+ : squares)
-    for (int64_t d = 0; d < D; ++d) {
-        const float c = xhat[d] - mean;
-        xhat[d] = c;
-        squares += c * c;
-    }
-    const float rstd = 1.f / sqrtf(squares / (float)D + eps);
-#pragma omp simd
-    for (int64_t d = 0; d < D; ++d) xhat[d] *= rstd;
-    return rstd;
-}
-
-/* One row of the forward: x = z + base (base may be NULL), y = layer_norm(x) (gamma, beta), v = relu(y) into out
- * (unless NULL) and into the running max pool; xhat and *rstd kept for the backward unless NULL. */
-VN_INLINE void forward_row(const float *restrict z, const float *restrict base, const int64_t D,
-                           float *restrict out, float *restrict xhat_out, float *restrict rstd,
-                           float *restrict pool, const float *restrict gamma, const float *restrict beta,
-                           const float eps) {
-    float xhat[VN_MAX_D];
-    const float r = base ? norm_row(z, base, xhat, D, eps) : norm_row(z, NULL, xhat, D, eps);
-    if (xhat_out) {
-        memcpy(xhat_out, xhat, (size_t)D * sizeof(float));
-        *rstd = r;
-    }
-    if (out) {
-#pragma omp simd
-        for (int64_t d = 0; d < D; ++d) {
-            const float y = xhat[d] * gamma[d] + beta[d];
-            const float v = y > 0.f ? y : 0.f;
-            out[d] = v;
-            pool[d] = v > pool[d] ? v : pool[d];
-        }
-    } else {
-#pragma omp simd
-        for (int64_t d = 0; d < D; ++d) {
-            const float y = xhat[d] * gamma[d] + beta[d];
-            pool[d] = y > pool[d] ? y : pool[d];
-        }
-    }
-}
-
 /* The GEMM z = h W^T, for VN_ROWS rows at a time, of the 64-wide layers (the paper's width): the rows' 64
  * outputs stay in vector registers over the whole reduction, and z never goes to memory, only to the caller's
  * small block. One 64-byte vector type; with AVX-512 it is one register, so 4 rows are 16 accumulators, else
@@ -94,7 +40,12 @@ static void gemm_rows_64(const float *restrict h, const int64_t K, const float *
     if (rows == VN_ROWS) {
         for (int64_t k = 0; k < K; ++k) {
             const vn_v16 *w = (const vn_v16 *)(wt + k * 64);
-            const vn_v16 w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];
+            vn_v16 w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];
+#ifdef __AVX512F__
+            /* Held in registers: left to itself the compiler folds each weight load into all four rows' FMAs,
+             * four times the loads, which run from L2 once the streaming rows have pushed W out of L1. */
+            __asm__("" : "+v"(w0), "+v"(w1), "+v"(w2), "+v"(w3));
+#endif
             for (int r = 0; r < VN_ROWS; ++r) {
                 const float a = h[r * K + k];
                 acc[r][0] += a * w0;
@@ -128,6 +79,68 @@ static void gemm_row(const float *restrict h, const int64_t K, const float *rest
 }
 #pragma GCC pop_options
 
+/* The forward of `rows` consecutive rows after their GEMM: x = z + base[r] (row r's polyline's row, or the bias),
+ * y = layer_norm(x) (torch's: biased variance), v = relu(y) into out[r] (unless out is NULL) and into the running
+ * max pool[r] of row r's polyline; xhat (x normalised, written over z) and 1/std kept for the backward unless
+ * xhat is NULL. The rows go through each step together: a row's statistics are a chain of dependent reductions,
+ * a square root and a division, and the rows' chains are independent, so interleaved they overlap in the
+ * pipeline instead of each row waiting on its own. */
+VN_INLINE void forward_rows(float *restrict z, const int rows, const int64_t D, const float *const *base,
+                            float *const *out, float *const *xhat, float *restrict rstd, float *const *pool,
+                            const float *restrict gamma, const float *restrict beta, const float eps) {
+    float mean[VN_ROWS], r_std[VN_ROWS];
+    for (int r = 0; r < rows; ++r) {
+        float *restrict x = z + r * D;
+        const float *restrict b = base[r];
+        float sum = 0.f;
+#pragma omp simd reduction(+ : sum)
+        for (int64_t d = 0; d < D; ++d) {
+            x[d] += b[d];
+            sum += x[d];
+        }
+        mean[r] = sum / (float)D;
+    }
+    for (int r = 0; r < rows; ++r) {
+        float *restrict x = z + r * D;
+        const float m = mean[r];
+        float squares = 0.f;
+#pragma omp simd reduction(+ : squares)
+        for (int64_t d = 0; d < D; ++d) {
+            const float c = x[d] - m;
+            x[d] = c;
+            squares += c * c;
+        }
+        r_std[r] = 1.f / sqrtf(squares / (float)D + eps);
+    }
+    for (int r = 0; r < rows; ++r) {
+        float *restrict x = z + r * D;
+        float *restrict p = pool[r];
+        const float s = r_std[r];
+        if (out) {
+            float *restrict o = out[r];
+#pragma omp simd
+            for (int64_t d = 0; d < D; ++d) {
+                x[d] *= s;
+                const float y = x[d] * gamma[d] + beta[d];
+                const float v = y > 0.f ? y : 0.f;
+                o[d] = v;
+                p[d] = v > p[d] ? v : p[d];
+            }
+        } else {
+#pragma omp simd
+            for (int64_t d = 0; d < D; ++d) {
+                x[d] *= s;
+                const float y = x[d] * gamma[d] + beta[d];
+                p[d] = y > p[d] ? y : p[d];
+            }
+        }
+        if (xhat) {
+            memcpy(xhat[r], x, (size_t)D * sizeof(float));
+            rstd[r] = s;
+        }
+    }
+}
+
 /* The first polyline that starts at or after row `row` (P if none): threads split the rows evenly, at polyline
  * boundaries, so that each polyline is pooled by one thread. */
 static int64_t polyline_at(const int64_t *restrict offsets, const int64_t P, const int64_t row) {
@@ -158,6 +171,8 @@ void vn_layer_forward(const int64_t V, const int64_t P, const int64_t K, const i
         const int64_t end = offsets[last];
         int64_t p = first;
         float z[VN_ROWS * VN_MAX_D];
+        const float *row_base[VN_ROWS];
+        float *row_out[VN_ROWS], *row_xhat[VN_ROWS], *row_pool[VN_ROWS];
         for (int64_t i = offsets[first]; i < end; i += VN_ROWS) {
             const int rows = end - i < VN_ROWS ? (int)(end - i) : VN_ROWS;
             if (D == 64)
@@ -167,17 +182,19 @@ void vn_layer_forward(const int64_t V, const int64_t P, const int64_t K, const i
             for (int r = 0; r < rows; ++r) {
                 const int64_t row = i + r;
                 while (row >= offsets[p + 1]) ++p;
-                const float *row_base = base ? base + p * base_stride : NULL;
-                float *row_out = out ? out + row * D : NULL;
-                float *row_xhat = xhat ? xhat + row * D : NULL;
-                float *row_rstd = xhat ? rstd + row : NULL;
-                if (D == 64)
-                    forward_row(z + r * 64, row_base, 64, row_out, row_xhat, row_rstd, pooled + p * 64, gamma,
-                                beta, eps);
-                else
-                    forward_row(z + r * D, row_base, D, row_out, row_xhat, row_rstd, pooled + p * D, gamma,
-                                beta, eps);
+                row_base[r] = base + p * base_stride;
+                row_pool[r] = pooled + p * D;
+                row_out[r] = out ? out + row * D : NULL;
+                row_xhat[r] = xhat ? xhat + row * D : NULL;
             }
+            float *const *o_out = out ? row_out : NULL, *const *x_out = xhat ? row_xhat : NULL;
+            float *const r_out = xhat ? rstd + i : NULL;
+            /* Specialised on the full block of the 64-wide layers, so the compiler unrolls the rows and the
+             * features: that is almost every row. */
+            if (D == 64 && rows == VN_ROWS)
+                forward_rows(z, VN_ROWS, 64, row_base, o_out, x_out, r_out, row_pool, gamma, beta, eps);
+            else
+                forward_rows(z, rows, D, row_base, o_out, x_out, r_out, row_pool, gamma, beta, eps);
         }
     }
 }

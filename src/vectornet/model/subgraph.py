@@ -27,7 +27,7 @@ runs as torch ops, to float32 rounding the same numbers.
 
 from __future__ import annotations
 
-from typing import Final
+from typing import Final, cast
 
 import torch
 import torch.nn.functional as F
@@ -196,17 +196,35 @@ _is_exporting = getattr(torch.compiler, "is_exporting", lambda: False)
 def _native(x: torch.Tensor, weight: torch.Tensor) -> bool:
     """Whether layers of ``weight.shape[0]`` features on ``x`` run on :mod:`vectornet.kernels` (else torch ops).
 
-    They do in eager float32 on the CPU, not under autocast, tracing, ``torch.compile`` or export, nor under a
-    dispatch mode (such as the FLOP counter), which would not see the kernels' GEMMs.
+    They do in eager float32 on the CPU, not under autocast, tracing or export, nor under a dispatch mode (such as
+    the FLOP counter), which would not see the kernels' GEMMs. Under ``torch.compile`` see :func:`_compiled_native`.
     """
     return (
-        all(t.device.type == "cpu" and t.dtype == torch.float32 and type(t) in (torch.Tensor, nn.Parameter)
-            for t in (x, weight))
-        and not torch.is_autocast_enabled("cpu") and not torch.jit.is_tracing()  # type: ignore[attr-defined,no-untyped-call]
-        and not torch.compiler.is_compiling() and not _is_exporting()
-        and not torch.onnx.is_in_onnx_export() and _get_current_dispatch_mode() is None
+        _float32_cpu(x, weight) and all(type(t) in (torch.Tensor, nn.Parameter) for t in (x, weight))
+        and not torch.jit.is_tracing()  # type: ignore[attr-defined,no-untyped-call]
+        and not torch.compiler.is_compiling() and _get_current_dispatch_mode() is None
         and kernels.available(weight.shape[0])
     )
+
+
+def _float32_cpu(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    return (x.device.type == "cpu" and x.dtype == torch.float32 and weight.dtype == torch.float32
+            and not torch.is_autocast_enabled("cpu") and not _is_exporting() and not torch.onnx.is_in_onnx_export())
+
+
+@torch.compiler.assume_constant_result  # type: ignore[untyped-decorator]
+def _kernels_available(features: int) -> bool:
+    return kernels.available(features)
+
+
+def _compiled_native(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether a graph that ``torch.compile`` captures runs the subgraph as :func:`native_subgraph`'s one op.
+
+    Only for inference (the op has no backward), in float32 on the CPU and not for export: ONNX has no such op.
+    Whether the kernels load is read once, when the graph is captured.
+    """
+    return (torch.compiler.is_compiling() and not torch.is_grad_enabled() and _float32_cpu(x, weight)
+            and _kernels_available(weight.shape[0]))
 
 
 class _NativeLayer(torch.autograd.Function):
@@ -289,28 +307,83 @@ class SubgraphLayer(nn.Module):
         the native kernels (see :func:`_native`). Without ``nodes`` the node features may be None (the last
         layer's, which only its pool is read of).
         """
-        weight, bias = self.linear.weight, self.linear.bias
-        base: torch.Tensor
-        if pooled is None:
-            node_weight, base, rows = weight, bias, None
-        else:
-            node_weight = weight[:, : self.node_width]
-            base, rows = torch.addmm(bias, pooled, weight[:, self.node_width :].t()), vector_polyline
         norm = self.norm
         if offsets is not None:
-            if torch.is_grad_enabled() and any(t.requires_grad for t in (h, weight, base, norm.weight, norm.bias)):
-                out, pooled_out = _NativeLayer.apply(  # type: ignore[no-untyped-call]
-                    h, node_weight, base, norm.weight, norm.bias, offsets, norm.eps, nodes
-                )
-            else:
-                out, _, _, pooled_out = kernels.layer_forward(
-                    h, node_weight, base, offsets, norm.weight, norm.bias, norm.eps, nodes, save=False
-                )
-            return out, pooled_out
-        z = project_nodes(h, node_weight, base, rows)
+            return _native_layer(h, pooled, self.linear.weight, self.linear.bias, norm.weight, norm.bias, norm.eps,
+                                 offsets, nodes)
+        node_weight, base = _split_linear(self.linear.weight, self.linear.bias, pooled, self.node_width)
+        z = project_nodes(h, node_weight, base, None if pooled is None else vector_polyline)
         # The in-place ReLU is safe: layer_norm saves its input and statistics for backward, not its output.
         normed = F.layer_norm(z, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
         return relu_max_pool(normed, vector_polyline, num_polylines, index)
+
+
+def _split_linear(
+    weight: torch.Tensor, bias: torch.Tensor, pooled: torch.Tensor | None, node_width: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(W_h, base)`` of a layer's Linear on ``[h; g]``: ``base = W_g g + b`` per polyline, or ``b`` if no ``g``."""
+    if pooled is None:
+        return weight, bias
+    return weight[:, :node_width], torch.addmm(bias, pooled, weight[:, node_width:].t())
+
+
+def _native_layer(
+    h: torch.Tensor, pooled: torch.Tensor | None, weight: torch.Tensor, bias: torch.Tensor, gamma: torch.Tensor,
+    beta: torch.Tensor, eps: float, offsets: torch.Tensor, nodes: bool,
+) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """One :class:`SubgraphLayer` on the native kernels, from its parameters (through autograd where it needs to)."""
+    node_weight, base = _split_linear(weight, bias, pooled, h.shape[1])
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (h, node_weight, base, gamma, beta)):
+        out, pooled_out = _NativeLayer.apply(  # type: ignore[no-untyped-call]
+            h, node_weight, base, gamma, beta, offsets, eps, nodes
+        )
+        return out, pooled_out
+    out, _, _, pooled_out = kernels.layer_forward(h, node_weight, base, offsets, gamma, beta, eps, nodes, save=False)
+    return out, pooled_out
+
+
+def _by_polyline(
+    vectors: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(vectors, vector_polyline, offsets)`` with each polyline's vectors one run of rows, as the kernels take them.
+
+    Every :class:`~vectornet.data.sample.Batch` has them so; other input is sorted (stably), which changes no
+    polyline feature.
+    """
+    if vector_polyline.shape[0] > 1 and not bool((vector_polyline[1:] >= vector_polyline[:-1]).all()):
+        order = torch.argsort(vector_polyline, stable=True)
+        vectors, vector_polyline = vectors[order], vector_polyline[order]
+    return vectors, vector_polyline, polyline_offsets(vector_polyline, num_polylines)
+
+
+@torch.library.custom_op("vectornet::native_subgraph", mutates_args=(), device_types="cpu")  # type: ignore[misc]
+def native_subgraph(
+    vectors: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int, weights: list[torch.Tensor],
+    biases: list[torch.Tensor], gammas: list[torch.Tensor], betas: list[torch.Tensor], eps: list[float],
+) -> torch.Tensor:
+    """A :class:`PolylineSubgraph`'s ``[num_polylines, hidden]`` polyline features on the native kernels, as one op.
+
+    The layers' parameters come in layer order.
+    ``torch.compile`` cannot trace the kernels (a ctypes call) and would break its graph there; as an op, a
+    compiled inference graph calls them like any other kernel (:func:`_compiled_native`). It has no backward.
+    """
+    vectors, _, offsets = _by_polyline(vectors, vector_polyline, num_polylines)
+    h: torch.Tensor | None = vectors
+    pooled: torch.Tensor | None = None
+    last = len(weights) - 1
+    for i, parameters in enumerate(zip(weights, biases, gammas, betas, strict=True)):
+        assert h is not None  # only the last layer skips its node features
+        h, pooled = _native_layer(h, pooled, *parameters, eps[i], offsets, nodes=i < last)
+    assert pooled is not None
+    return pooled
+
+
+@native_subgraph.register_fake  # type: ignore[misc]
+def _native_subgraph_shape(
+    vectors: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int, weights: list[torch.Tensor],
+    biases: list[torch.Tensor], gammas: list[torch.Tensor], betas: list[torch.Tensor], eps: list[float],
+) -> torch.Tensor:
+    return vectors.new_empty(num_polylines, weights[-1].shape[0])
 
 
 class PolylineSubgraph(nn.Module):
@@ -333,19 +406,22 @@ class PolylineSubgraph(nn.Module):
 
     def forward(self, vectors: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int) -> torch.Tensor:
         """Encode ``[V, in_features]`` vectors into ``[num_polylines, hidden]`` polyline features."""
+        layers = [cast(SubgraphLayer, layer) for layer in self.layers]
+        if _compiled_native(vectors, layers[0].linear.weight):
+            out: torch.Tensor = torch.ops.vectornet.native_subgraph(
+                vectors, vector_polyline, num_polylines, [layer.linear.weight for layer in layers],
+                [layer.linear.bias for layer in layers], [layer.norm.weight for layer in layers],
+                [layer.norm.bias for layer in layers], [layer.norm.eps for layer in layers],
+            )
+            return out
         offsets = None
-        if _native(vectors, self.layers[0].linear.weight):  # type: ignore[union-attr,arg-type]
-            # The kernels take each polyline's vectors as one run of rows (as every Batch has them); the polyline
-            # features do not depend on the vectors' order.
-            if vector_polyline.shape[0] > 1 and not bool((vector_polyline[1:] >= vector_polyline[:-1]).all()):
-                order = torch.argsort(vector_polyline, stable=True)
-                vectors, vector_polyline = vectors[order], vector_polyline[order]
-            offsets = polyline_offsets(vector_polyline, num_polylines)
+        if _native(vectors, layers[0].linear.weight):
+            vectors, vector_polyline, offsets = _by_polyline(vectors, vector_polyline, num_polylines)
         index = vector_polyline.unsqueeze(1).expand(-1, self.hidden)
-        last = len(self.layers) - 1
+        last = len(layers) - 1
         h: torch.Tensor | None = vectors
         pooled: torch.Tensor | None = None
-        for i, layer in enumerate(self.layers):
+        for i, layer in enumerate(layers):
             assert h is not None  # only the last layer may skip its node features
             h, pooled = layer(h, pooled, vector_polyline, num_polylines, index, offsets, nodes=i < last)
         assert pooled is not None
