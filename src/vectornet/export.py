@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from vectornet.compiled import CompiledModel
+from vectornet.compiled import INPUTS, CompiledModel, TensorGraph, graph_inputs
 from vectornet.data.sample import Batch, Sample, collate
 from vectornet.errors import CheckpointError, MissingExtraError
 from vectornet.model.vectornet import ModelConfig, Prediction, VectorNet
@@ -38,8 +38,6 @@ RUNTIMES: Final = ("torch", "compiled", "onnxruntime")
 ONNX_FORMAT: Final = "vectornet-onnx-v1"
 # Opset 20: what torch 2.13's exporter emits; ONNX Runtime runs it from 1.17 on.
 OPSET: Final = 20
-INPUTS: Final = ("vectors", "vector_polyline", "polyline_scene", "polyline_category", "polyline_id_xy",
-                 "polyline_offsets", "target_polyline", "history", "history_valid")
 OUTPUTS: Final = ("trajectories", "log_scale", "mode_logits", "attention")
 META_FORMAT: Final = "vectornet.format"
 META_MODEL_CONFIG: Final = "vectornet.model_config"
@@ -49,33 +47,6 @@ PARITY_TOLERANCE_M: Final = 1e-4
 _EXTRA_HINT: Final = 'pip install "vectornet[onnx]" (onnx, onnxscript, onnxruntime)'
 # A PyTorch checkpoint is a zip archive; an ONNX file is a protobuf, which never starts with these bytes.
 _ZIP_MAGIC: Final = b"PK\x03\x04"
-
-
-def graph_inputs(batch: Batch) -> dict[str, torch.Tensor]:
-    """The tensors of ``batch`` that the exported graph takes, by input name."""
-    return {name: getattr(batch, name) for name in INPUTS}
-
-
-class _Graph(nn.Module):
-    """The model's inference path as a function of tensors, the form ``torch.onnx.export`` traces."""
-
-    def __init__(self, model: VectorNet) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, vectors: torch.Tensor, vector_polyline: torch.Tensor, polyline_scene: torch.Tensor,
-                polyline_category: torch.Tensor, polyline_id_xy: torch.Tensor, polyline_offsets: torch.Tensor,
-                target_polyline: torch.Tensor, history: torch.Tensor,
-                history_valid: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """``(trajectories, log_scale, mode_logits, attention)`` of the batch these tensors make."""
-        b = target_polyline.shape[0]
-        # The model reads no label, pose or id: they are empty stand-ins here, not graph inputs.
-        batch = Batch(vectors, vector_polyline, polyline_scene, polyline_category, polyline_id_xy, polyline_offsets,
-                      target_polyline, history, history_valid, future=history.new_zeros(b, 0, 2),
-                      future_valid=history_valid.new_zeros(b, 0), origin=history.new_zeros(b, 2, dtype=torch.float64),
-                      heading=history.new_zeros(b, dtype=torch.float64), scenario_ids=[], track_ids=[])
-        pred = self.model(batch)
-        return pred.trajectories, pred.log_scale, pred.mode_logits, pred.attention
 
 
 def example_batch(config: ModelConfig, *, scenes: int = 3, history_steps: int = 20, seed: int = 0) -> Batch:
@@ -164,7 +135,7 @@ def export_onnx(
               "polyline_category": {0: polylines}, "polyline_id_xy": {0: polylines},
               "polyline_offsets": {0: targets + 1}, "target_polyline": {0: targets},
               "history": {0: targets, 1: steps}, "history_valid": {0: targets, 1: steps}}
-    graph = _Graph(model).eval()
+    graph = TensorGraph(model).eval()
     was_training = model.training
     dest = Path(path)
     dest.parent.mkdir(parents=True, exist_ok=True)

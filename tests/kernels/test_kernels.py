@@ -12,7 +12,6 @@ import torch.nn.functional as F
 
 from vectornet import kernels
 from vectornet.cpu import torch_threads
-from vectornet.model.subgraph import polyline_offsets
 
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None and not os.environ.get("CC"), reason="no C compiler")
 
@@ -25,7 +24,9 @@ def ragged(rows: int, polylines: int, features: int, seed: int) -> tuple[torch.T
     vector_polyline[vector_polyline == 1] = 0
     vector_polyline[vector_polyline == polylines - 1] = polylines - 2
     z = torch.randn(rows, features, generator=generator) * 3 + 1
-    return z, vector_polyline, polyline_offsets(vector_polyline, polylines)
+    offsets = kernels.polyline_offsets(vector_polyline, polylines)
+    assert offsets is not None
+    return z, vector_polyline, offsets
 
 
 def reference(
@@ -120,6 +121,67 @@ def test_backward_matches_autograd(rows: int, features: int, threads: int, uses:
     torch.testing.assert_close(grad_rows, per_polyline, rtol=1e-4, atol=1e-4 * scale)
     torch.testing.assert_close(grad_gamma, g.grad, rtol=1e-4, atol=1e-4 * g.grad.abs().max().item())
     torch.testing.assert_close(grad_beta, b.grad, rtol=1e-4, atol=1e-4 * b.grad.abs().max().item())
+
+
+def test_polyline_offsets() -> None:
+    """Offsets of sorted rows (polylines without rows included), None for unsorted ones, an error out of range."""
+    vector_polyline = torch.tensor([0, 0, 2, 2, 2, 3, 5])
+    expected = torch.cumsum(torch.bincount(vector_polyline, minlength=7), 0)
+    assert torch.equal(kernels.polyline_offsets(vector_polyline, 7), torch.cat([torch.zeros(1, dtype=torch.long),
+                                                                                  expected]))
+    assert torch.equal(kernels.polyline_offsets(vector_polyline[:0], 2), torch.zeros(3, dtype=torch.long))
+    assert kernels.polyline_offsets(vector_polyline.flip(0), 7) is None
+    with pytest.raises(ValueError, match=r"outside 0 \.\. 4"):
+        kernels.polyline_offsets(vector_polyline, 5)
+    with pytest.raises(ValueError, match="int64"):
+        kernels.polyline_offsets(vector_polyline.int(), 7)
+
+
+def layer_by_layer(
+    h: torch.Tensor, offsets: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.Tensor],
+    gammas: list[torch.Tensor], betas: list[torch.Tensor],
+) -> torch.Tensor:
+    """The subgraph as :func:`kernels.layer_forward` layer after layer, the pooled half projected by torch."""
+    pooled = None
+    for weight, bias, gamma, beta in zip(weights, biases, gammas, betas, strict=True):
+        width = h.shape[1]
+        base = bias if pooled is None else bias + pooled @ weight[:, width:].t()
+        out, _, _, pooled = kernels.layer_forward(h, weight[:, :width], base, offsets, gamma, beta, 1e-5, True,
+                                                  False)
+        assert out is not None
+        h = out
+    assert pooled is not None
+    return pooled
+
+
+@pytest.mark.parametrize(("features", "threads"), [(64, 1), (64, 2), (24, 2)])
+def test_whole_subgraph_matches_its_layers(features: int, threads: int) -> None:
+    """The inference kernel (each polyline through every layer, a chunk of polylines at a time) gives the layers'
+    pooled features: with polylines longer than a chunk, runs of more empty polylines than a chunk holds, and the
+    64-wide and other widths."""
+    generator = torch.Generator().manual_seed(features + threads)
+    counts = torch.randint(1, 20, (400,), generator=generator)
+    counts[10] = 700  # longer than a chunk
+    counts[100:230] = 0  # more empty polylines in a row than a chunk holds
+    offsets = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts, 0)])
+    rows, width = int(offsets[-1]), 24
+    h = torch.randn(rows, width, generator=generator)
+    weights = [torch.randn(features, width, generator=generator) / width**0.5]
+    weights += [torch.randn(features, 2 * features, generator=generator) / features**0.5 for _ in range(2)]
+    biases = [torch.randn(features, generator=generator) * 0.1 for _ in range(3)]
+    norms = [norm_parameters(features, seed) for seed in range(3)]
+    gammas, betas = [g for g, _ in norms], [b for _, b in norms]
+    with torch_threads(threads):
+        pooled = kernels.subgraph_forward(h, offsets, weights, biases, gammas, betas, [1e-5] * 3)
+        again = kernels.subgraph_forward(h, offsets, weights, biases, gammas, betas, [1e-5] * 3)
+        expected = layer_by_layer(h, offsets, weights, biases, gammas, betas)
+    torch.testing.assert_close(pooled, expected, rtol=1e-4, atol=1e-5)
+    assert torch.equal(pooled, again)
+    assert (pooled[100:230] == 0).all() and (pooled[10] > 0).any()
+    with pytest.raises(ValueError, match=r"layer 1's weight must be"):
+        kernels.subgraph_forward(h, offsets, [weights[0], weights[0]], biases[:2], gammas[:2], betas[:2], [1e-5] * 2)
+    with pytest.raises(ValueError, match="same number"):
+        kernels.subgraph_forward(h, offsets, weights, biases[:2], gammas, betas, [1e-5] * 3)
 
 
 def test_same_threads_give_bitwise_the_same_results() -> None:

@@ -96,6 +96,10 @@ def _load() -> _Library:
     library.vn_layer_forward.restype = None
     library.vn_norm_relu_pool_backward.argtypes = [size, size, *[pointer] * 11, ctypes.c_int]
     library.vn_norm_relu_pool_backward.restype = None
+    library.vn_subgraph_forward.argtypes = [size] * 5 + [pointer] * 8 + [ctypes.c_int]
+    library.vn_subgraph_forward.restype = ctypes.c_int
+    library.vn_polyline_offsets.argtypes = [size, size, pointer, pointer]
+    library.vn_polyline_offsets.restype = ctypes.c_int
     library.vn_max_features.restype = ctypes.c_int
     loaded: _Library = library  # type: ignore[assignment]
     loaded.max_features = library.vn_max_features()
@@ -157,6 +161,29 @@ def _checked_offsets(offsets: torch.Tensor, rows: int) -> None:
         raise ValueError(f"offsets must be a contiguous int64 CPU tensor, got {offsets.dtype} on {offsets.device}")
     if offsets.dim() != 1 or offsets.shape[0] < 1 or int(offsets[-1]) != rows:
         raise ValueError(f"offsets must be [P + 1] and end at the {rows} rows, got shape {list(offsets.shape)}")
+
+
+def polyline_offsets(vector_polyline: torch.Tensor, num_polylines: int) -> torch.Tensor | None:
+    """``[num_polylines + 1]`` row offsets, polyline ``p`` owning rows ``offsets[p]:offsets[p + 1]``.
+
+    None unless ``vector_polyline`` (each row's polyline, int64) is non-decreasing, so that each polyline's rows
+    are one run.
+
+    Raises:
+        ValueError: where a row's polyline is outside ``0 .. num_polylines - 1``.
+    """
+    library = _library()
+    assert library is not None, "native kernels are not available"
+    if vector_polyline.dtype != torch.int64 or vector_polyline.device.type != "cpu" or vector_polyline.dim() != 1:
+        raise ValueError(f"vector_polyline must be a 1-D int64 CPU tensor, got {vector_polyline.dtype} "
+                         f"{list(vector_polyline.shape)} on {vector_polyline.device}")
+    vector_polyline = vector_polyline.contiguous()
+    offsets = vector_polyline.new_empty(num_polylines + 1)
+    status = library.vn_polyline_offsets(vector_polyline.shape[0], num_polylines, vector_polyline.data_ptr(),
+                                         offsets.data_ptr())
+    if status == 2:
+        raise ValueError(f"a vector's polyline index is outside 0 .. {num_polylines - 1}")
+    return None if status else offsets
 
 
 def layer_forward(
@@ -225,3 +252,44 @@ def norm_relu_pool_backward(
                                        grad_base.data_ptr(), partial.data_ptr(), threads)
     grad_gamma, grad_beta = partial.sum(0)
     return grad_z, grad_base, grad_gamma, grad_beta
+
+
+def subgraph_forward(
+    h: torch.Tensor, offsets: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.Tensor],
+    gammas: list[torch.Tensor], betas: list[torch.Tensor], eps: list[float],
+) -> torch.Tensor:
+    """The ``[P, D]`` polyline features of a whole subgraph of ``L`` layers, for inference, in one call.
+
+    ``h`` is the ``[V, K]`` input vectors, polyline ``p`` owning rows ``offsets[p]:offsets[p + 1]``; ``weights[l]``
+    is layer ``l``'s Linear weight as torch stores it (``[D, K]`` for the first layer, ``[D, 2D]`` after it, on
+    ``[h; g]``), ``biases``, ``gammas`` and ``betas`` its ``[D]`` vectors, ``eps`` its LayerNorm epsilon. Each
+    thread takes its polylines through every layer a few at a time, so that no node feature goes to memory: the
+    same numbers as :func:`layer_forward` layer after layer (to float32 rounding), without its ``[V, D]`` buffers.
+    """
+    library = _library()
+    assert library is not None, "native kernels are not available"
+    layers = len(weights)
+    if not layers or not len(biases) == len(gammas) == len(betas) == len(eps) == layers:
+        raise ValueError(f"subgraph_forward needs the same number (>= 1) of weights, biases, gammas, betas and eps, "
+                         f"got {[len(x) for x in (weights, biases, gammas, betas, eps)]}")
+    h = h.contiguous()
+    parameters = [[t.contiguous() for t in group] for group in (weights, biases, gammas, betas)]
+    _checked(h, *(t for group in parameters for t in group))
+    _checked_offsets(offsets, h.shape[0])
+    (rows, width), features = h.shape, weights[0].shape[0]
+    if features > library.max_features:
+        raise ValueError(f"native kernels take at most {library.max_features} features, got {features}")
+    for layer, weight in enumerate(parameters[0]):
+        expected = [features, width if layer == 0 else 2 * features]
+        if list(weight.shape) != expected:
+            raise ValueError(f"layer {layer}'s weight must be {expected}, got {list(weight.shape)}")
+    if any(list(t.shape) != [features] for group in parameters[1:] for t in group):
+        raise ValueError(f"biases, gammas and betas must be [{features}] each")
+    pointers = [(ctypes.c_void_p * layers)(*(t.data_ptr() for t in group)) for group in parameters]
+    eps_array = (ctypes.c_float * layers)(*eps)
+    pooled = h.new_empty(offsets.shape[0] - 1, features)
+    status = library.vn_subgraph_forward(rows, pooled.shape[0], layers, width, features, offsets.data_ptr(),
+                                         h.data_ptr(), *pointers, eps_array, pooled.data_ptr(), _threads(rows))
+    if status:
+        raise MemoryError("vn_subgraph_forward could not allocate its buffers")
+    return pooled

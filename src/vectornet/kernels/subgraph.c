@@ -12,6 +12,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 #include <omp.h>
 
@@ -152,10 +153,58 @@ static int64_t polyline_at(const int64_t *restrict offsets, const int64_t P, con
     return lo;
 }
 
-/* Forward of one subgraph layer over P polylines: x = h W^T + base[p] for the rows of polyline p, h [V, K], wt
- * [K, D] (W transposed), base [P, D] with base_stride D or the bias [D] with base_stride 0. Writes pooled [P, D],
- * the per-polyline max of relu(layer_norm(x)) (0 for an empty polyline); out [V, D] = relu(layer_norm(x))
- * unless out is NULL; xhat [V, D] (the normalised rows) and rstd [V] unless xhat is NULL, for the backward. */
+/* One layer over the rows of polylines first .. last - 1: x = h W^T + base[p] for the rows of polyline p, h [., K],
+ * wt [K, D] (W transposed), base [., D] with base_stride D or the bias [D] with base_stride 0. Adds each polyline's
+ * max of relu(layer_norm(x)) into pooled (which the caller zeroes); writes out = relu(layer_norm(x)) unless out
+ * is NULL, and xhat (the normalised rows) and rstd unless xhat is NULL. h, out, xhat and rstd are indexed from
+ * row row0, base (per polyline) and pooled from polyline p0: the whole batch's arrays, or one chunk's. */
+static void layer_polylines(const int64_t *restrict offsets, const int64_t first, const int64_t last,
+                            const int64_t row0, const int64_t p0, const int64_t K, const int64_t D,
+                            const float *restrict h, const float *restrict wt, const float *restrict base,
+                            const int64_t base_stride, const float *restrict gamma, const float *restrict beta,
+                            const float eps, float *restrict out, float *restrict xhat, float *restrict rstd,
+                            float *restrict pooled) {
+    const int64_t end = offsets[last];
+    int64_t p = first;
+    float z[VN_ROWS * VN_MAX_D];
+    const float *row_base[VN_ROWS];
+    float *row_out[VN_ROWS], *row_xhat[VN_ROWS], *row_pool[VN_ROWS];
+    for (int64_t i = offsets[first]; i < end; i += VN_ROWS) {
+        const int rows = end - i < VN_ROWS ? (int)(end - i) : VN_ROWS;
+        const int64_t local = i - row0;
+        if (D == 64)
+            gemm_rows_64(h + local * K, K, wt, rows, z);
+        else
+            for (int r = 0; r < rows; ++r) gemm_row(h + (local + r) * K, K, wt, D, z + r * D);
+        for (int r = 0; r < rows; ++r) {
+            while (i + r >= offsets[p + 1]) ++p;
+            row_base[r] = base + (p - p0) * base_stride;
+            row_pool[r] = pooled + (p - p0) * D;
+            row_out[r] = out ? out + (local + r) * D : NULL;
+            row_xhat[r] = xhat ? xhat + (local + r) * D : NULL;
+        }
+        float *const *o_out = out ? row_out : NULL, *const *x_out = xhat ? row_xhat : NULL;
+        float *const r_out = xhat ? rstd + local : NULL;
+        /* Specialised on the full block of the 64-wide layers, so the compiler unrolls the rows and the features:
+         * that is almost every row. */
+        if (D == 64 && rows == VN_ROWS)
+            forward_rows(z, VN_ROWS, 64, row_base, o_out, x_out, r_out, row_pool, gamma, beta, eps);
+        else
+            forward_rows(z, rows, D, row_base, o_out, x_out, r_out, row_pool, gamma, beta, eps);
+    }
+}
+
+/* This thread's share of P polylines over V rows: whole polylines, about V / T rows each. */
+static void thread_polylines(const int64_t *restrict offsets, const int64_t P, const int64_t V,
+                             int64_t *restrict first, int64_t *restrict last) {
+    const int64_t t = omp_get_thread_num(), T = omp_get_num_threads();
+    *first = polyline_at(offsets, P, V * t / T);
+    *last = t + 1 == T ? P : polyline_at(offsets, P, V * (t + 1) / T);
+}
+
+/* Forward of one subgraph layer over P polylines (layer_polylines over the whole batch, h [V, K]). Writes pooled
+ * [P, D] (0 for an empty polyline: relu's output is >= 0, so 0 is the max-pool's identity), out [V, D] unless out
+ * is NULL, xhat [V, D] and rstd [V] unless xhat is NULL, for the backward. */
 void vn_layer_forward(const int64_t V, const int64_t P, const int64_t K, const int64_t D,
                       const int64_t *restrict offsets, const float *restrict h, const float *restrict wt,
                       const float *restrict base, const int64_t base_stride, const float *restrict gamma,
@@ -163,40 +212,93 @@ void vn_layer_forward(const int64_t V, const int64_t P, const int64_t K, const i
                       float *restrict rstd, float *restrict pooled, const int threads) {
 #pragma omp parallel num_threads(threads)
     {
-        const int64_t t = omp_get_thread_num(), T = omp_get_num_threads();
-        const int64_t first = polyline_at(offsets, P, V * t / T);
-        const int64_t last = t + 1 == T ? P : polyline_at(offsets, P, V * (t + 1) / T);
-        /* ReLU output is >= 0, so 0 is the max-pool's identity, and an empty polyline pools to 0. */
+        int64_t first, last;
+        thread_polylines(offsets, P, V, &first, &last);
         memset(pooled + first * D, 0, (size_t)((last - first) * D) * sizeof(float));
-        const int64_t end = offsets[last];
-        int64_t p = first;
-        float z[VN_ROWS * VN_MAX_D];
-        const float *row_base[VN_ROWS];
-        float *row_out[VN_ROWS], *row_xhat[VN_ROWS], *row_pool[VN_ROWS];
-        for (int64_t i = offsets[first]; i < end; i += VN_ROWS) {
-            const int rows = end - i < VN_ROWS ? (int)(end - i) : VN_ROWS;
-            if (D == 64)
-                gemm_rows_64(h + i * K, K, wt, rows, z);
-            else
-                for (int r = 0; r < rows; ++r) gemm_row(h + (i + r) * K, K, wt, D, z + r * D);
-            for (int r = 0; r < rows; ++r) {
-                const int64_t row = i + r;
-                while (row >= offsets[p + 1]) ++p;
-                row_base[r] = base + p * base_stride;
-                row_pool[r] = pooled + p * D;
-                row_out[r] = out ? out + row * D : NULL;
-                row_xhat[r] = xhat ? xhat + row * D : NULL;
-            }
-            float *const *o_out = out ? row_out : NULL, *const *x_out = xhat ? row_xhat : NULL;
-            float *const r_out = xhat ? rstd + i : NULL;
-            /* Specialised on the full block of the 64-wide layers, so the compiler unrolls the rows and the
-             * features: that is almost every row. */
-            if (D == 64 && rows == VN_ROWS)
-                forward_rows(z, VN_ROWS, 64, row_base, o_out, x_out, r_out, row_pool, gamma, beta, eps);
-            else
-                forward_rows(z, rows, D, row_base, o_out, x_out, r_out, row_pool, gamma, beta, eps);
-        }
+        layer_polylines(offsets, first, last, 0, 0, K, D, h, wt, base, base_stride, gamma, beta, eps, out, xhat,
+                        rstd, pooled);
     }
+}
+
+/* base [n, D] = pooled [n, D] W_g^T + bias, W_g^T [D, D]: the next layer's term of each polyline. */
+static void project_pooled(const float *restrict pooled, const int64_t n, const int64_t D,
+                           const float *restrict wt_g, const float *restrict bias, float *restrict base) {
+    for (int64_t i = 0; i < n; i += VN_ROWS) {
+        const int rows = n - i < VN_ROWS ? (int)(n - i) : VN_ROWS;
+        if (D == 64)
+            gemm_rows_64(pooled + i * 64, 64, wt_g, rows, base + i * 64);
+        else
+            for (int r = 0; r < rows; ++r) gemm_row(pooled + (i + r) * D, D, wt_g, D, base + (i + r) * D);
+    }
+    for (int64_t i = 0; i < n; ++i)
+#pragma omp simd
+        for (int64_t d = 0; d < D; ++d) base[i * D + d] += bias[d];
+}
+
+/* Polylines and rows of one chunk: the inference forward takes whole polylines through every layer a chunk at a
+ * time, so that a chunk's node features stay in cache from one layer to the next. */
+#define VN_CHUNK_ROWS 128
+#define VN_CHUNK_POLYLINES 64
+
+/* The whole subgraph's inference forward: L layers of D features over P polylines, the first on the V x K0 input
+ * rows h, each later one on [its predecessor's nodes; their polyline's pool]. weights[l] is layer l's [D, K0] or
+ * [D, 2D] Linear weight as torch stores it (row-major), biases, gammas and betas its [D] vectors, eps its epsilon.
+ * Writes pooled [P, D], the last layer's max-pool. Returns 0, or -1 where a buffer cannot be allocated.
+ *
+ * Each thread takes its polylines through all the layers, a chunk at a time (no barrier: a polyline needs only
+ * its own pooled feature), and no node feature goes to memory beyond the chunk's two buffers. */
+int vn_subgraph_forward(const int64_t V, const int64_t P, const int64_t L, const int64_t K0, const int64_t D,
+                        const int64_t *restrict offsets, const float *restrict h, const float *const *weights,
+                        const float *const *biases, const float *const *gammas, const float *const *betas,
+                        const float *restrict eps, float *restrict pooled, const int threads) {
+    /* W transposed, [K, D] per half (the GEMMs read one row of it per step of the reduction). */
+    float *wt = malloc((size_t)(K0 + (L - 1) * 2 * D) * (size_t)D * sizeof(float));
+    if (!wt) return -1;
+    for (int64_t l = 0, at = 0; l < L; ++l) {
+        const int64_t K = l ? 2 * D : K0;
+        for (int64_t k = 0; k < K; ++k)
+            for (int64_t d = 0; d < D; ++d) wt[at + k * D + d] = weights[l][d * K + k];
+        at += K * D;
+    }
+    int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+    {
+        int64_t first, last;
+        thread_polylines(offsets, P, V, &first, &last);
+        int64_t most = VN_CHUNK_ROWS;
+        for (int64_t p = first; p < last; ++p)
+            if (offsets[p + 1] - offsets[p] > most) most = offsets[p + 1] - offsets[p];
+        /* Two node buffers, and the chunk's pool and base. */
+        float *buffer = malloc((size_t)(2 * most + 2 * VN_CHUNK_POLYLINES) * (size_t)D * sizeof(float));
+        failed = buffer == NULL;
+        for (int64_t a = first; a < last && buffer;) {
+            int64_t b = a + 1;
+            while (b < last && b - a < VN_CHUNK_POLYLINES && offsets[b + 1] - offsets[a] <= VN_CHUNK_ROWS) ++b;
+            const int64_t row0 = offsets[a], n = b - a;
+            float *nodes[2] = {buffer, buffer + most * D};
+            float *pool = buffer + 2 * most * D, *base = pool + VN_CHUNK_POLYLINES * D;
+            const float *in = h + row0 * K0;
+            int64_t K = K0;
+            const float *layer_wt = wt;
+            for (int64_t l = 0; l < L; ++l) {
+                if (l) {
+                    project_pooled(pool, n, D, layer_wt + D * D, biases[l], base);
+                    in = nodes[(l - 1) % 2];
+                }
+                memset(pool, 0, (size_t)(n * D) * sizeof(float));
+                float *dest = l + 1 == L ? pooled + a * D : pool;
+                if (l + 1 == L) memset(dest, 0, (size_t)(n * D) * sizeof(float));
+                layer_polylines(offsets, a, b, row0, a, K, D, in, layer_wt, l ? base : biases[0], l ? D : 0,
+                                gammas[l], betas[l], eps[l], l + 1 == L ? NULL : nodes[l % 2], NULL, NULL, dest);
+                layer_wt += (l ? 2 * D : K0) * D;
+                K = D;
+            }
+            a = b;
+        }
+        free(buffer);
+    }
+    free(wt);
+    return failed ? -1 : 0;
 }
 
 /* dL/dy of one row, y = xhat * gamma + beta: the upstream gradient of relu(y) (if any), plus the polyline's
@@ -283,6 +385,23 @@ void vn_norm_relu_pool_backward(const int64_t P, const int64_t D, const int64_t 
                                   grad_out, grad_pool, grad_z, grad_base + p * D, grad_gamma, grad_beta);
         }
     }
+}
+
+/* offsets [P + 1] of the rows of each of P polylines, from each of V rows' polyline index. Returns 0; 1 (offsets
+ * unset) if the indices decrease somewhere, so that a polyline's rows are not one run; 2 if one is outside
+ * 0 .. P - 1. */
+int vn_polyline_offsets(const int64_t V, const int64_t P, const int64_t *restrict vector_polyline,
+                        int64_t *restrict offsets) {
+    int64_t p = 0;
+    offsets[0] = 0;
+    for (int64_t i = 0; i < V; ++i) {
+        const int64_t q = vector_polyline[i];
+        if (q < 0 || q >= P) return 2;
+        if (q < p) return 1;
+        while (p < q) offsets[++p] = i;
+    }
+    while (p < P) offsets[++p] = V;
+    return 0;
 }
 
 int vn_max_features(void) { return VN_MAX_D; }

@@ -178,16 +178,6 @@ def project_nodes(
     return _project(h, weight, base, vector_polyline)
 
 
-def polyline_offsets(vector_polyline: torch.Tensor, num_polylines: int) -> torch.Tensor:
-    """``[num_polylines + 1]`` row offsets: polyline ``p`` owns rows ``offsets[p]:offsets[p + 1]``.
-
-    Requires ``vector_polyline`` non-decreasing (every :class:`~vectornet.data.sample.Batch` is).
-    """
-    offsets = vector_polyline.new_zeros(num_polylines + 1)
-    torch.cumsum(torch.bincount(vector_polyline, minlength=num_polylines), 0, out=offsets[1:])
-    return offsets
-
-
 # torch.compiler.is_exporting is newer than the oldest torch we support (2.4); its export traces with dynamo,
 # which is_compiling sees, and with fake tensors, which the dispatch-mode check sees.
 _is_exporting = getattr(torch.compiler, "is_exporting", lambda: False)
@@ -303,9 +293,9 @@ class SubgraphLayer(nn.Module):
         """``(node features [V, hidden], pooled features [num_polylines, hidden])`` of this layer.
 
         ``index`` is ``vector_polyline`` expanded to ``[V, hidden]`` and ``offsets`` its
-        :func:`polyline_offsets`, both shared by the layers of a subgraph; given ``offsets``, the layer runs on
-        the native kernels (see :func:`_native`). Without ``nodes`` the node features may be None (the last
-        layer's, which only its pool is read of).
+        :func:`vectornet.kernels.polyline_offsets`, both shared by the layers of a subgraph; given ``offsets``, the
+        layer runs on the native kernels (see :func:`_native`). Without ``nodes`` the node features may be None
+        (the last layer's, which only its pool is read of).
         """
         norm = self.norm
         if offsets is not None:
@@ -350,32 +340,32 @@ def _by_polyline(
     Every :class:`~vectornet.data.sample.Batch` has them so; other input is sorted (stably), which changes no
     polyline feature.
     """
-    if vector_polyline.shape[0] > 1 and not bool((vector_polyline[1:] >= vector_polyline[:-1]).all()):
+    offsets = kernels.polyline_offsets(vector_polyline, num_polylines)
+    if offsets is None:
         order = torch.argsort(vector_polyline, stable=True)
         vectors, vector_polyline = vectors[order], vector_polyline[order]
-    return vectors, vector_polyline, polyline_offsets(vector_polyline, num_polylines)
+        offsets = kernels.polyline_offsets(vector_polyline, num_polylines)
+        assert offsets is not None
+    return vectors, vector_polyline, offsets
 
 
-@torch.library.custom_op("vectornet::native_subgraph", mutates_args=(), device_types="cpu")  # type: ignore[misc]
-def native_subgraph(
+def _native_subgraph(
     vectors: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int, weights: list[torch.Tensor],
     biases: list[torch.Tensor], gammas: list[torch.Tensor], betas: list[torch.Tensor], eps: list[float],
 ) -> torch.Tensor:
-    """A :class:`PolylineSubgraph`'s ``[num_polylines, hidden]`` polyline features on the native kernels, as one op.
+    """A :class:`PolylineSubgraph`'s ``[num_polylines, hidden]`` polyline features for inference, on the kernels.
 
-    The layers' parameters come in layer order.
-    ``torch.compile`` cannot trace the kernels (a ctypes call) and would break its graph there; as an op, a
-    compiled inference graph calls them like any other kernel (:func:`_compiled_native`). It has no backward.
+    One call of :func:`vectornet.kernels.subgraph_forward`; the layers' parameters come in layer order.
     """
     vectors, _, offsets = _by_polyline(vectors, vector_polyline, num_polylines)
-    h: torch.Tensor | None = vectors
-    pooled: torch.Tensor | None = None
-    last = len(weights) - 1
-    for i, parameters in enumerate(zip(weights, biases, gammas, betas, strict=True)):
-        assert h is not None  # only the last layer skips its node features
-        h, pooled = _native_layer(h, pooled, *parameters, eps[i], offsets, nodes=i < last)
-    assert pooled is not None
-    return pooled
+    return kernels.subgraph_forward(vectors, offsets, weights, biases, gammas, betas, eps)
+
+
+# torch.compile cannot trace the kernels (a ctypes call) and would break its graph there; as an op, a compiled
+# inference graph calls them like any other kernel (see _compiled_native). It has no backward.
+native_subgraph = torch.library.custom_op(
+    "vectornet::native_subgraph", _native_subgraph, mutates_args=(), device_types="cpu"
+)
 
 
 @native_subgraph.register_fake  # type: ignore[misc]
@@ -407,15 +397,16 @@ class PolylineSubgraph(nn.Module):
     def forward(self, vectors: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int) -> torch.Tensor:
         """Encode ``[V, in_features]`` vectors into ``[num_polylines, hidden]`` polyline features."""
         layers = [cast(SubgraphLayer, layer) for layer in self.layers]
+        parameters = self._parameter_lists()
         if _compiled_native(vectors, layers[0].linear.weight):
-            out: torch.Tensor = torch.ops.vectornet.native_subgraph(
-                vectors, vector_polyline, num_polylines, [layer.linear.weight for layer in layers],
-                [layer.linear.bias for layer in layers], [layer.norm.weight for layer in layers],
-                [layer.norm.bias for layer in layers], [layer.norm.eps for layer in layers],
-            )
+            out: torch.Tensor = torch.ops.vectornet.native_subgraph(vectors, vector_polyline, num_polylines,
+                                                                    *parameters)
             return out
         offsets = None
         if _native(vectors, layers[0].linear.weight):
+            tensors = [vectors, *(t for group in parameters[:4] for t in group)]
+            if not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors)):
+                return _native_subgraph(vectors, vector_polyline, num_polylines, *parameters)
             vectors, vector_polyline, offsets = _by_polyline(vectors, vector_polyline, num_polylines)
         index = vector_polyline.unsqueeze(1).expand(-1, self.hidden)
         last = len(layers) - 1
@@ -426,3 +417,12 @@ class PolylineSubgraph(nn.Module):
             h, pooled = layer(h, pooled, vector_polyline, num_polylines, index, offsets, nodes=i < last)
         assert pooled is not None
         return pooled
+
+    def _parameter_lists(
+        self,
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor], list[torch.Tensor], list[float]]:
+        """The layers' Linear weights and biases, LayerNorm weights and biases, and epsilons, in layer order."""
+        layers = [cast(SubgraphLayer, layer) for layer in self.layers]
+        return ([layer.linear.weight for layer in layers], [layer.linear.bias for layer in layers],
+                [layer.norm.weight for layer in layers], [layer.norm.bias for layer in layers],
+                [layer.norm.eps for layer in layers])
