@@ -5,7 +5,8 @@ features (the normalisation and its backward, the ReLU and its mask, the scatter
 comparison that route the pooled gradient back): memory-bound work that took more time than the layer's GEMMs.
 ``subgraph.c`` computes the forward's GEMM a few rows at a time and normalises, activates and pools those rows
 while they are in registers, so the pre-activations never go to memory; the backward is one pass over the rows.
-Both run over polylines on torch's intra-op threads; the backward's GEMMs stay torch's.
+Both run over polylines on torch's intra-op threads; the backward's GEMMs stay torch's. For inference,
+:func:`subgraph_forward` takes each polyline through every layer in one call, with no ``[V, D]`` buffer at all.
 
 The C file is compiled on first use with the system's C compiler (``$CC``, else ``cc``) for this CPU and OpenMP,
 and cached under ``$VECTORNET_CACHE_DIR`` (default ``~/.cache/vectornet``), keyed by the source, the compiler,

@@ -21,8 +21,9 @@ batched GEMM over one slice of the vectors per thread does (``benchmarks/results
 On the CPU in float32, each layer runs on the native kernels of :mod:`vectornet.kernels`: the forward (GEMM,
 LayerNorm, ReLU, max-pool) in one pass over the nodes, the backward of the LayerNorm, ReLU and max-pool in
 another, instead of about a dozen torch ops; the last layer does not write its node features, which nothing
-reads. Elsewhere (a GPU, bfloat16 autocast, export, ``torch.compile``) or without a C compiler the same layer
-runs as torch ops, to float32 rounding the same numbers.
+reads. Without autograd the whole subgraph is one kernel call, which a ``torch.compile`` inference graph also
+makes, as the op ``vectornet::native_subgraph``. Elsewhere (a GPU, bfloat16 autocast, export, a compiled graph
+with autograd) or without a C compiler the same layers run as torch ops, to float32 rounding the same numbers.
 """
 
 from __future__ import annotations
@@ -397,13 +398,13 @@ class PolylineSubgraph(nn.Module):
     def forward(self, vectors: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int) -> torch.Tensor:
         """Encode ``[V, in_features]`` vectors into ``[num_polylines, hidden]`` polyline features."""
         layers = [cast(SubgraphLayer, layer) for layer in self.layers]
-        parameters = self._parameter_lists()
         if _compiled_native(vectors, layers[0].linear.weight):
             out: torch.Tensor = torch.ops.vectornet.native_subgraph(vectors, vector_polyline, num_polylines,
-                                                                    *parameters)
+                                                                    *self._parameter_lists())
             return out
         offsets = None
         if _native(vectors, layers[0].linear.weight):
+            parameters = self._parameter_lists()
             tensors = [vectors, *(t for group in parameters[:4] for t in group)]
             if not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors)):
                 return _native_subgraph(vectors, vector_polyline, num_polylines, *parameters)
