@@ -140,6 +140,12 @@ def disabled() -> Iterator[None]:
         _enabled = before
 
 
+def _loaded() -> _Library:
+    library = _library()
+    assert library is not None, "native kernels are not available"
+    return library
+
+
 def _pointer(tensor: torch.Tensor | None) -> int | None:
     return None if tensor is None else tensor.data_ptr()
 
@@ -173,8 +179,7 @@ def polyline_offsets(vector_polyline: torch.Tensor, num_polylines: int) -> torch
     Raises:
         ValueError: where a row's polyline is outside ``0 .. num_polylines - 1``.
     """
-    library = _library()
-    assert library is not None, "native kernels are not available"
+    library = _loaded()
     if vector_polyline.dtype != torch.int64 or vector_polyline.device.type != "cpu" or vector_polyline.dim() != 1:
         raise ValueError(f"vector_polyline must be a 1-D int64 CPU tensor, got {vector_polyline.dtype} "
                          f"{list(vector_polyline.shape)} on {vector_polyline.device}")
@@ -199,8 +204,7 @@ def layer_forward(
     unless ``nodes``; ``xhat`` (``[V, D]``, the normalised rows) and ``rstd`` (``[V]``, the reciprocal standard
     deviations) are None unless ``save``: they are what :func:`norm_relu_pool_backward` takes.
     """
-    library = _library()
-    assert library is not None, "native kernels are not available"
+    library = _loaded()
     h = h.contiguous()
     # [K, D]: the GEMM reads one row of it per step of the reduction.
     weight_t = weight.t().contiguous()
@@ -234,8 +238,7 @@ def norm_relu_pool_backward(
     The backward of :func:`layer_forward`'s LayerNorm, ReLU and max-pool (``save=True``), given the gradients
     of its node output and/or of ``pooled`` (at least one).
     """
-    library = _library()
-    assert library is not None, "native kernels are not available"
+    library = _loaded()
     if grad_out is None and grad_pooled is None:
         raise ValueError("norm_relu_pool_backward needs grad_out or grad_pooled")
     grad_out = None if grad_out is None else grad_out.contiguous()
@@ -267,8 +270,7 @@ def subgraph_forward(
     thread takes its polylines through every layer a few at a time, so that no node feature goes to memory: the
     same numbers as :func:`layer_forward` layer after layer (to float32 rounding), without its ``[V, D]`` buffers.
     """
-    library = _library()
-    assert library is not None, "native kernels are not available"
+    library = _loaded()
     layers = len(weights)
     if not layers or not len(biases) == len(gammas) == len(betas) == len(eps) == layers:
         raise ValueError(f"subgraph_forward needs the same number (>= 1) of weights, biases, gammas, betas and eps, "

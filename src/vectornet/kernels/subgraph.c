@@ -22,7 +22,7 @@
 /* The GEMM z = h W^T, for VN_ROWS rows at a time, of the 64-wide layers (the paper's width): the rows' 64
  * outputs stay in vector registers over the whole reduction, and z never goes to memory, only to the caller's
  * small block. One 64-byte vector type; with AVX-512 it is one register, so 4 rows are 16 accumulators, else
- * (AVX2: two registers each) one row at a time. FMA contraction is on here, as in a BLAS; the forward row above
+ * (AVX2: two registers each) one row at a time. FMA contraction is on here, as in a BLAS; the rest of the forward
  * and the backward keep it off. */
 typedef float vn_v16 __attribute__((vector_size(64), aligned(4)));
 #ifdef __AVX512F__
@@ -79,6 +79,15 @@ static void gemm_row(const float *restrict h, const int64_t K, const float *rest
     }
 }
 #pragma GCC pop_options
+
+/* z [rows, D] = h [rows, K] W^T, wt [K, D] (W transposed), rows <= VN_ROWS. */
+static void gemm_rows(const float *restrict h, const int64_t K, const float *restrict wt, const int64_t D,
+                      const int rows, float *restrict z) {
+    if (D == 64)
+        gemm_rows_64(h, K, wt, rows, z);
+    else
+        for (int r = 0; r < rows; ++r) gemm_row(h + r * K, K, wt, D, z + r * D);
+}
 
 /* The forward of `rows` consecutive rows after their GEMM: x = z + base[r] (row r's polyline's row, or the bias),
  * y = layer_norm(x) (torch's: biased variance), v = relu(y) into out[r] (unless out is NULL) and into the running
@@ -172,10 +181,7 @@ static void layer_polylines(const int64_t *restrict offsets, const int64_t first
     for (int64_t i = offsets[first]; i < end; i += VN_ROWS) {
         const int rows = end - i < VN_ROWS ? (int)(end - i) : VN_ROWS;
         const int64_t local = i - row0;
-        if (D == 64)
-            gemm_rows_64(h + local * K, K, wt, rows, z);
-        else
-            for (int r = 0; r < rows; ++r) gemm_row(h + (local + r) * K, K, wt, D, z + r * D);
+        gemm_rows(h + local * K, K, wt, D, rows, z);
         for (int r = 0; r < rows; ++r) {
             while (i + r >= offsets[p + 1]) ++p;
             row_base[r] = base + (p - p0) * base_stride;
@@ -223,13 +229,8 @@ void vn_layer_forward(const int64_t V, const int64_t P, const int64_t K, const i
 /* base [n, D] = pooled [n, D] W_g^T + bias, W_g^T [D, D]: the next layer's term of each polyline. */
 static void project_pooled(const float *restrict pooled, const int64_t n, const int64_t D,
                            const float *restrict wt_g, const float *restrict bias, float *restrict base) {
-    for (int64_t i = 0; i < n; i += VN_ROWS) {
-        const int rows = n - i < VN_ROWS ? (int)(n - i) : VN_ROWS;
-        if (D == 64)
-            gemm_rows_64(pooled + i * 64, 64, wt_g, rows, base + i * 64);
-        else
-            for (int r = 0; r < rows; ++r) gemm_row(pooled + (i + r) * D, D, wt_g, D, base + (i + r) * D);
-    }
+    for (int64_t i = 0; i < n; i += VN_ROWS)
+        gemm_rows(pooled + i * D, D, wt_g, D, n - i < VN_ROWS ? (int)(n - i) : VN_ROWS, base + i * D);
     for (int64_t i = 0; i < n; ++i)
 #pragma omp simd
         for (int64_t d = 0; d < D; ++d) base[i * D + d] += bias[d];
@@ -278,20 +279,19 @@ int vn_subgraph_forward(const int64_t V, const int64_t P, const int64_t L, const
             float *nodes[2] = {buffer, buffer + most * D};
             float *pool = buffer + 2 * most * D, *base = pool + VN_CHUNK_POLYLINES * D;
             const float *in = h + row0 * K0;
-            int64_t K = K0;
             const float *layer_wt = wt;
             for (int64_t l = 0; l < L; ++l) {
                 if (l) {
+                    /* The previous layer's pool is read here, before this layer pools over it. */
                     project_pooled(pool, n, D, layer_wt + D * D, biases[l], base);
                     in = nodes[(l - 1) % 2];
                 }
-                memset(pool, 0, (size_t)(n * D) * sizeof(float));
-                float *dest = l + 1 == L ? pooled + a * D : pool;
-                if (l + 1 == L) memset(dest, 0, (size_t)(n * D) * sizeof(float));
-                layer_polylines(offsets, a, b, row0, a, K, D, in, layer_wt, l ? base : biases[0], l ? D : 0,
-                                gammas[l], betas[l], eps[l], l + 1 == L ? NULL : nodes[l % 2], NULL, NULL, dest);
+                const int final = l + 1 == L;
+                float *dest = final ? pooled + a * D : pool;
+                memset(dest, 0, (size_t)(n * D) * sizeof(float));
+                layer_polylines(offsets, a, b, row0, a, l ? D : K0, D, in, layer_wt, l ? base : biases[0], l ? D : 0,
+                                gammas[l], betas[l], eps[l], final ? NULL : nodes[l % 2], NULL, NULL, dest);
                 layer_wt += (l ? 2 * D : K0) * D;
-                K = D;
             }
             a = b;
         }

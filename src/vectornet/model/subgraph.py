@@ -299,10 +299,17 @@ class SubgraphLayer(nn.Module):
         (the last layer's, which only its pool is read of).
         """
         norm = self.norm
-        if offsets is not None:
-            return _native_layer(h, pooled, self.linear.weight, self.linear.bias, norm.weight, norm.bias, norm.eps,
-                                 offsets, nodes)
         node_weight, base = _split_linear(self.linear.weight, self.linear.bias, pooled, self.node_width)
+        if offsets is not None:
+            if torch.is_grad_enabled() and any(t.requires_grad for t in (h, node_weight, base, norm.weight, norm.bias)):
+                out, pooled_out = _NativeLayer.apply(  # type: ignore[no-untyped-call]
+                    h, node_weight, base, norm.weight, norm.bias, offsets, norm.eps, nodes
+                )
+            else:
+                out, _, _, pooled_out = kernels.layer_forward(
+                    h, node_weight, base, offsets, norm.weight, norm.bias, norm.eps, nodes, save=False
+                )
+            return out, pooled_out
         z = project_nodes(h, node_weight, base, None if pooled is None else vector_polyline)
         # The in-place ReLU is safe: layer_norm saves its input and statistics for backward, not its output.
         normed = F.layer_norm(z, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
@@ -316,21 +323,6 @@ def _split_linear(
     if pooled is None:
         return weight, bias
     return weight[:, :node_width], torch.addmm(bias, pooled, weight[:, node_width:].t())
-
-
-def _native_layer(
-    h: torch.Tensor, pooled: torch.Tensor | None, weight: torch.Tensor, bias: torch.Tensor, gamma: torch.Tensor,
-    beta: torch.Tensor, eps: float, offsets: torch.Tensor, nodes: bool,
-) -> tuple[torch.Tensor | None, torch.Tensor]:
-    """One :class:`SubgraphLayer` on the native kernels, from its parameters (through autograd where it needs to)."""
-    node_weight, base = _split_linear(weight, bias, pooled, h.shape[1])
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (h, node_weight, base, gamma, beta)):
-        out, pooled_out = _NativeLayer.apply(  # type: ignore[no-untyped-call]
-            h, node_weight, base, gamma, beta, offsets, eps, nodes
-        )
-        return out, pooled_out
-    out, _, _, pooled_out = kernels.layer_forward(h, node_weight, base, offsets, gamma, beta, eps, nodes, save=False)
-    return out, pooled_out
 
 
 def _by_polyline(
@@ -397,23 +389,23 @@ class PolylineSubgraph(nn.Module):
 
     def forward(self, vectors: torch.Tensor, vector_polyline: torch.Tensor, num_polylines: int) -> torch.Tensor:
         """Encode ``[V, in_features]`` vectors into ``[num_polylines, hidden]`` polyline features."""
-        layers = [cast(SubgraphLayer, layer) for layer in self.layers]
-        if _compiled_native(vectors, layers[0].linear.weight):
+        first_weight = cast(SubgraphLayer, self.layers[0]).linear.weight
+        if _compiled_native(vectors, first_weight):
             out: torch.Tensor = torch.ops.vectornet.native_subgraph(vectors, vector_polyline, num_polylines,
                                                                     *self._parameter_lists())
             return out
         offsets = None
-        if _native(vectors, layers[0].linear.weight):
+        if _native(vectors, first_weight):
             parameters = self._parameter_lists()
             tensors = [vectors, *(t for group in parameters[:4] for t in group)]
             if not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors)):
                 return _native_subgraph(vectors, vector_polyline, num_polylines, *parameters)
             vectors, vector_polyline, offsets = _by_polyline(vectors, vector_polyline, num_polylines)
         index = vector_polyline.unsqueeze(1).expand(-1, self.hidden)
-        last = len(layers) - 1
+        last = len(self.layers) - 1
         h: torch.Tensor | None = vectors
         pooled: torch.Tensor | None = None
-        for i, layer in enumerate(layers):
+        for i, layer in enumerate(self.layers):
             assert h is not None  # only the last layer may skip its node features
             h, pooled = layer(h, pooled, vector_polyline, num_polylines, index, offsets, nodes=i < last)
         assert pooled is not None
